@@ -1,0 +1,33 @@
+"""A recipe that learns on a 2-core CPU in about an hour: the paper's code path at a smaller scale."""
+from configs import paper
+
+
+def get_config(arg=None):
+  c = paper.get_config(arg)
+  c.image_size = 112
+  c.num_refs = 8
+  c.num_points = 120
+  c.model.dim = 64
+  c.model.rotations = 4
+  c.model.stem_fields = 4
+  c.model.stage_fields = (8, 8, 12)
+  c.model.num_heads = 4
+  c.model.mixer_iters = 2
+  c.model.sap_iters = 1
+  c.model.saf_iters = 1
+  c.model.marq_iters = 1
+  c.model.head_channels = 8
+  c.data.synthetic_objects = 60
+  c.data.synthetic_images = 600
+  c.optim.learning_rate = 3e-4
+  c.optim.warmup_steps = 100
+  c.optim.schedule = 'cosine'
+  c.optim.grad_clip_norm = 1.0
+  c.batch_size = 8
+  c.total_steps = 3000
+  c.log_every = 25
+  c.checkpoint_every = 250
+  c.eval_every = 500
+  c.eval.num_refs = 8
+  c.eval.ransac_reproj_px = 4.0
+  return c

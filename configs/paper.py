@@ -1,0 +1,100 @@
+"""The paper's configuration (MixRI, ICCV 2025; SPEC sections 5-8): every other config starts from this one.
+
+Usage: python train.py --config configs/paper.py --workdir runs/paper [--config.model.dim=128 ...]
+"""
+import ml_collections
+
+
+def get_config(arg=None):
+  del arg
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.image_size = 224          # query crop and reference side (H = W)
+  c.num_refs = 12             # S at training time
+  c.num_points = 240          # N sampled object points
+
+  # --- Network (paper 3.3-3.4, SPEC 5) ---
+  c.model = ml_collections.ConfigDict()
+  c.model.dim = 256                       # D
+  c.model.rotations = 8                   # C_n of the encoder: 8, 4 (exact, rot90) or 0 (no equivariance)
+  c.model.stem_fields = 8                 # regular fields (each of size n) after the lifting conv
+  c.model.stage_fields = (16, 24, 32)     # fields per residual stage; each stage halves the resolution
+  c.model.blocks_per_stage = 1
+  c.model.num_heads = 8
+  c.model.mlp_ratio = 4
+  c.model.mixer_iters = 4                 # n0
+  c.model.sap_iters = 2                   # n1
+  c.model.saf_iters = 2                   # n2
+  c.model.marq_iters = 2                  # n3
+  c.model.use_sap = True
+  c.model.use_saf = True
+  c.model.use_marq = True
+  c.model.head_channels = 16              # channels of the Conv3D backbone over the cost volume
+  c.model.head_layers = 2
+  c.model.point_kernel = 1                # Conv3D kernel along the point axis: (point_kernel, 3, 3)
+  c.model.softargmax_temperature = 20.0   # TAPIR-style spatial soft-argmax
+  c.model.softargmax_radius = 5.0         # cells around the hard argmax
+  c.model.dtype = 'float32'               # compute dtype ('bfloat16' on accelerators)
+
+  # --- Correspondences and crops (SPEC 3, 4) ---
+  c.data = ml_collections.ConfigDict()
+  c.data.dataset_dir = ''                 # prepared shards; '' = the embedded synthetic default
+  c.data.occlusion_tau = 0.004            # tau, metres
+  c.data.erode_iterations = 3
+  c.data.crop_scale = 1.0
+  c.data.box_jitter = 0.05                # fraction of the box side, uniform, centre and scale
+  c.data.mask_background = True
+  c.data.min_visib_fract = 0.1
+  c.data.augment = True                   # GigaPose query augmentations (SPEC 8)
+  c.data.augment_p = 0.8
+  c.data.prefetch = 2
+  c.data.max_bad_samples = 100
+  c.data.num_workers = 1
+  # Embedded synthetic default (used when dataset_dir is ''):
+  c.data.synthetic_objects = 200
+  c.data.synthetic_images = 2000
+  c.data.synthetic_val_objects = 10
+  c.data.synthetic_val_images = 50
+
+  # --- Loss (paper 3.5, SPEC 6) ---
+  c.loss = ml_collections.ConfigDict()
+  c.loss.loc_weight = 100.0               # lambda
+  c.loss.huber_delta = 0.0357             # 4 px at 224, on coordinates normalised to [-1, 1]
+
+  # --- Optimiser and schedule (supplementary, SPEC 8) ---
+  c.optim = ml_collections.ConfigDict()
+  c.optim.learning_rate = 1e-4
+  c.optim.b1 = 0.9
+  c.optim.b2 = 0.999
+  c.optim.weight_decay = 5e-4
+  c.optim.warmup_steps = 200
+  c.optim.schedule = 'constant'           # after warm-up: 'constant' | 'cosine' | 'linear'
+  c.optim.grad_clip_norm = 0.0            # 0 disables clipping
+
+  c.batch_size = 32                       # global batch: 8 per device on the paper's 4 GPUs
+  c.total_steps = 600_000
+  c.log_every = 100
+  c.checkpoint_every = 5000
+  c.keep_checkpoints = 3
+  c.eval_every = 5000                     # validation loss on held-out synthetic objects
+  c.eval_batches = 4
+
+  # --- Distributed set-up (README: several hosts) ---
+  c.distributed = ml_collections.ConfigDict()
+  c.distributed.coordinator_address = ''  # 'host:port'; '' = read the environment or run single-process
+  c.distributed.num_processes = 1
+  c.distributed.process_id = 0
+
+  # --- Evaluation on BOP (SPEC 7, 10) ---
+  c.eval = ml_collections.ConfigDict()
+  c.eval.num_refs = 12                    # S at test time: 12 or 24
+  c.eval.tau_occ = 0.8                    # use points with sigmoid(occ_logit) <= tau_occ
+  c.eval.ransac_reproj_px = 8.0           # in crop pixels
+  c.eval.ransac_iters = 200
+  c.eval.min_points = 6
+  c.eval.score = 'det_x_inliers'          # 'det_x_inliers' | 'det'
+  c.eval.batch_sizes = (1, 4, 16)         # detections are padded to one of these: nothing recompiles
+  c.eval.references = 'fps'               # 'fps' (MixRI) | 'retrieval' (MixRI+, 4 refs)
+  c.eval.method = 'network'             # 'network' | 'oracle' (ground-truth u0, O0) | 'retrieval' (baseline)
+  c.eval.bank_cache = ''                  # '' = <dataset_dir>/mixri_banks
+  return c

@@ -1,0 +1,37 @@
+"""Runs every code path of the paper's configuration in seconds on a CPU: the tests use it."""
+from configs import paper
+
+
+def get_config(arg=None):
+  c = paper.get_config(arg)
+  c.image_size = 64
+  c.num_refs = 4
+  c.num_points = 32
+  c.model.dim = 32
+  c.model.rotations = 4
+  c.model.stem_fields = 2
+  c.model.stage_fields = (2, 4, 4)
+  c.model.num_heads = 2
+  c.model.mlp_ratio = 2
+  c.model.mixer_iters = 1
+  c.model.sap_iters = 1
+  c.model.saf_iters = 1
+  c.model.marq_iters = 1
+  c.model.head_channels = 4
+  c.model.head_layers = 1
+  c.data.synthetic_objects = 6
+  c.data.synthetic_images = 6
+  c.data.synthetic_val_objects = 2
+  c.data.synthetic_val_images = 2
+  c.data.prefetch = 1
+  c.optim.warmup_steps = 2
+  c.optim.learning_rate = 1e-3
+  c.batch_size = 4
+  c.total_steps = 6
+  c.log_every = 1
+  c.checkpoint_every = 3
+  c.eval_every = 3
+  c.eval_batches = 1
+  c.eval.num_refs = 4
+  c.eval.batch_sizes = (1, 4)
+  return c

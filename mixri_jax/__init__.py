@@ -1,0 +1,1 @@
+"""MixRI in JAX/Flax."""
