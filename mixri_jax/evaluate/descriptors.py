@@ -1,0 +1,70 @@
+"""Matching a query to reference views by invariant encoder features (SPEC 2, MixRI+; the retrieval baseline).
+
+The encoder f_enc is rotation invariant: rotating an image rotates its feature map and keeps the feature
+vectors. So a map pooled over space is a global descriptor that ignores in-plane rotation (retrieval of the
+out-of-plane viewpoint, as GigaPose), and rotating a reference's map over a few angles finds the in-plane angle.
+"""
+import numpy as np
+
+
+def global_descriptors(feature_maps: np.ndarray) -> np.ndarray:
+  """Mean-pooled, L2-normalised feature maps.
+
+  feature_maps: [B, H', W', D] float32 (invariant encoder features). Returns [B, D] float32, unit norm.
+  """
+  pooled = feature_maps.mean(axis=(1, 2))
+  return pooled / np.maximum(np.linalg.norm(pooled, axis=-1, keepdims=True), 1e-12)
+
+
+def retrieve(query_descriptors: np.ndarray, bank_descriptors: np.ndarray) -> np.ndarray:
+  """Index of the most similar bank view (cosine similarity) for each query.
+
+  query_descriptors: [B, D] unit norm; bank_descriptors: [V, D] unit norm. Returns [B] int64 view indices.
+  """
+  return np.argmax(query_descriptors @ bank_descriptors.T, axis=-1)
+
+
+def rotate_feature_map(feature_map: np.ndarray, angle: float):
+  """The feature map of the image rotated by `angle` about its centre (bilinear; zero outside).
+
+  The image rotation is u' = A (u - c) + c with A = [[cos, -sin], [sin, cos]] in (x right, y down) pixels,
+  i.e. a camera roll Rz(angle) (see `baseline.roll`). Centre c = ((W' - 1) / 2, (H' - 1) / 2) in cells, which
+  is the image centre for the encoder's centre-symmetric strides (SPEC 5).
+  feature_map: [H', W', D]; angle: radians. Returns (rotated [H', W', D] float32, valid [H', W'] bool).
+  """
+  height, width = feature_map.shape[:2]
+  centre = np.array([(width - 1) / 2, (height - 1) / 2])
+  rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
+  target = np.stack([cols, rows], axis=-1) - centre
+  cos, sin = np.cos(angle), np.sin(angle)
+  # The source of each target cell is A^-1 (u' - c) + c.
+  source_x = cos * target[..., 0] + sin * target[..., 1] + centre[0]
+  source_y = -sin * target[..., 0] + cos * target[..., 1] + centre[1]
+  valid = (source_x >= 0) & (source_x <= width - 1) & (source_y >= 0) & (source_y <= height - 1)
+  x0 = np.clip(np.floor(source_x).astype(np.int64), 0, max(width - 2, 0))
+  y0 = np.clip(np.floor(source_y).astype(np.int64), 0, max(height - 2, 0))
+  x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+  wx = np.clip(source_x - x0, 0, 1)[..., None]
+  wy = np.clip(source_y - y0, 0, 1)[..., None]
+  top = feature_map[y0, x0] * (1 - wx) + feature_map[y0, x1] * wx
+  bottom = feature_map[y1, x0] * (1 - wx) + feature_map[y1, x1] * wx
+  rotated = (top * (1 - wy) + bottom * wy) * valid[..., None]
+  return rotated.astype(np.float32), valid
+
+
+def inplane_angle(query_map: np.ndarray, reference_map: np.ndarray, steps: int) -> tuple[float, float]:
+  """The in-plane rotation that best aligns a reference's feature map with the query's.
+
+  Scores each of `steps` angles 2 pi k / steps by the mean cosine similarity of the feature vectors of the cells
+  that both maps cover. query_map, reference_map: [H', W', D]. Returns (angle in radians, its score in [-1, 1]).
+  """
+  query = query_map / np.maximum(np.linalg.norm(query_map, axis=-1, keepdims=True), 1e-12)
+  best_angle, best_score = 0.0, -np.inf
+  for k in range(steps):
+    angle = 2 * np.pi * k / steps
+    rotated, valid = rotate_feature_map(reference_map, angle)
+    rotated /= np.maximum(np.linalg.norm(rotated, axis=-1, keepdims=True), 1e-12)
+    score = float((query * rotated).sum(-1)[valid].mean()) if valid.any() else -np.inf
+    if score > best_score:
+      best_angle, best_score = angle, score
+  return best_angle, best_score
