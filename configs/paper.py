@@ -97,4 +97,10 @@ def get_config(arg=None):
   c.eval.references = 'fps'               # 'fps' (MixRI) | 'retrieval' (MixRI+, 4 refs)
   c.eval.method = 'network'             # 'network' | 'oracle' (ground-truth u0, O0) | 'retrieval' (baseline)
   c.eval.bank_cache = ''                  # '' = <dataset_dir>/mixri_banks
+  c.eval.retrieval_neighbours = 3         # MixRI+: bank views closest (out of plane) to the retrieved one
+  c.eval.inplane_steps = 36               # retrieval baseline: in-plane angles tried (every 10 degrees)
+  c.eval.oracle_noise_px = 0.0            # oracle: Gaussian noise (std, crop pixels) added to the true u0
+  c.eval.oracle_match_iou = 0.5           # oracle/vis: a detection takes the gt instance its box overlaps most
+  c.eval.random_init = False              # no checkpoint needed: a randomly initialised network (tests, bench)
+  c.eval.vis_count = 8                    # detections drawn with --vis
   return c
