@@ -1,0 +1,190 @@
+"""The BOP19 score of a results csv, reproducing bop_toolkit's eval_bop19_pose (SPEC 10).
+
+AR_MSSD: mean recall over MSSD thresholds 0.05 .. 0.5 x diameter; AR_MSPD: over 5 .. 50 px x 640 / width;
+AR_VSD: over VSD taus 0.05 .. 0.5 x thresholds 0.05 .. 0.5 (null where the dataset has no depth images);
+AR: the mean of those available (all three on a BOP dataset with depth). Errors use models_eval and the
+symmetries of its models_info.json; matching and recall are in bop/matching.py.
+
+  python -m mixri_jax.bop.score --dataset_dir DIR --results METHOD_DATASET-SPLIT.csv [--targets FILE]
+
+prints a summary and, as its last line, one JSON object with the scores and the per-threshold recalls.
+"""
+import argparse
+import json
+import os
+import sys
+from typing import NamedTuple
+
+import numpy as np
+from tqdm import tqdm
+
+from mixri_jax.bop import errors, matching
+from mixri_jax.bop.csv_io import check_times, parse_results_filename, read_results
+from mixri_jax.datasets import bop
+from mixri_jax.geometry.symmetries import symmetry_transformations
+from mixri_jax.mesh import FLAT_COLOR, Mesh
+
+MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # fractions of the diameter
+MSPD_THRESHOLDS = np.arange(5, 51, 5)          # pixels at an image width of 640
+VSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)
+VSD_DELTAS = {'itodd': 0.005}                  # metres; errors.VSD_DELTA (15 mm) for every other dataset
+
+
+class TargetErrors(NamedTuple):
+  """Errors of one target's selected estimates (rows, decreasing score) to its object's G ground truths."""
+  valid: np.ndarray         # [G] bool
+  mssd: np.ndarray          # [E, G], fractions of the diameter (inf where the bounding spheres are apart)
+  mspd: np.ndarray          # [E, G], pixels x 640 / width
+  vsd: np.ndarray | None    # [E, G, T], one error per VSD tau
+
+
+class _Object(NamedTuple):
+  diameter: float
+  points: np.ndarray        # [V, 3] metres, models_eval vertices
+  sym_points: np.ndarray    # [K, V, 3]
+  mesh: Mesh | None         # for rendering VSD depth
+
+
+def _load_object(dataset_dir, obj_id, info, with_mesh):
+  points, faces = bop.read_model(bop.model_path(dataset_dir, obj_id, eval_models=True))
+  sym_R, sym_t = symmetry_transformations(info)
+  mesh = None
+  if with_mesh:
+    mesh = Mesh(vertices=points.astype(np.float32), faces=faces.astype(np.int32), name=f'obj_{obj_id:06d}',
+                vertex_colors=np.tile(np.array(FLAT_COLOR, np.uint8), (len(points), 1)))
+  return _Object(float(info['diameter']), points, errors.symmetric_points(points, sym_R, sym_t), mesh)
+
+
+def _has_depth(dataset_dir, split, scene_ids):
+  return all(os.path.isdir(os.path.join(bop.scene_dir(dataset_dir, split, s), 'depth')) for s in scene_ids)
+
+
+def _render_depth(mesh, T_m2c, K, height, width):
+  from mixri_jax.render import render_scene  # only VSD renders; MSSD/MSPD scoring does not need embree
+  return render_scene([mesh], T_m2c[None], K, height, width).depth
+
+
+def compute_errors(dataset_dir, split, targets, estimates, with_vsd, vsd_delta=errors.VSD_DELTA,
+                   progress=True):
+  """TargetErrors of every target, in the order of `targets`.
+
+  dataset_dir: a BOP dataset; split: its folder ('test'); targets: [bop.Target]; estimates: csv_io.Estimates.
+  with_vsd: also VSD (reads depth, renders models_eval with mixri_jax.render).
+  """
+  infos = bop.read_models_info(bop.models_info_path(dataset_dir, eval_models=True))
+  _, width, height, _ = bop.read_camera(os.path.join(dataset_dir, 'camera.json'))
+  mspd_factor = 640.0 / width
+  objects = {}
+  by_image_object = {}
+  for index, key in enumerate(zip(estimates.scene_id.tolist(), estimates.im_id.tolist(),
+                                  estimates.obj_id.tolist())):
+    by_image_object.setdefault(key, []).append(index)
+
+  results = []
+  scene = None
+  for target in tqdm(targets, desc='BOP errors', disable=not progress or None, file=sys.stderr):
+    if scene != target.scene_id:
+      scene = target.scene_id
+      path = bop.scene_dir(dataset_dir, split, scene)
+      scene_gt = bop.read_scene_gt(os.path.join(path, 'scene_gt.json'))
+      scene_gt_info = bop.read_scene_gt_info(os.path.join(path, 'scene_gt_info.json'))
+      scene_camera = bop.read_scene_camera(os.path.join(path, 'scene_camera.json'))
+      gt_renders = {}
+    try:
+      gts = scene_gt[target.im_id]
+      gt_infos = scene_gt_info[target.im_id]
+      camera = scene_camera[target.im_id]
+    except KeyError:
+      raise ValueError(f'{path}: no ground truth or camera for image {target.im_id} of the targets') from None
+    if target.obj_id not in objects:
+      if target.obj_id not in infos:
+        raise ValueError(f'{bop.models_info_path(dataset_dir, True)}: no entry for object {target.obj_id}')
+      objects[target.obj_id] = _load_object(dataset_dir, target.obj_id, infos[target.obj_id], with_vsd)
+    obj = objects[target.obj_id]
+
+    gt_ids = [i for i, gt in enumerate(gts) if gt.obj_id == target.obj_id]
+    valid = matching.valid_ground_truths([gt_infos[i]['visib_fract'] for i in gt_ids], target.inst_count)
+    candidates = np.asarray(by_image_object.get((target.scene_id, target.im_id, target.obj_id), []), np.int64)
+    selected = candidates[matching.top_estimates(estimates.score[candidates], target.inst_count)]
+
+    mssd = np.full((len(selected), len(gt_ids)), np.inf)
+    mspd = np.zeros((len(selected), len(gt_ids)))
+    vsd = np.ones((len(selected), len(gt_ids), len(errors.VSD_TAUS))) if with_vsd else None
+    if with_vsd and len(selected):
+      depth_test = bop.read_depth(bop.depth_path(path, target.im_id), camera.depth_scale)
+    for row, e in enumerate(selected):
+      T_est = estimates.T_m2c[e]
+      depth_est = None
+      for col, g in enumerate(gt_ids):
+        T_gt = gts[g].T_m2c
+        if errors.spheres_overlap(T_est[:3, 3], T_gt[:3, 3], obj.diameter):
+          mssd[row, col] = errors.mssd(T_est, T_gt, obj.points, obj.sym_points) / obj.diameter
+        mspd[row, col] = mspd_factor * errors.mspd(T_est, T_gt, camera.K, obj.points, obj.sym_points)
+        if with_vsd and errors.sphere_projections_overlap(T_est[:3, 3], T_gt[:3, 3], obj.diameter / 2):
+          if depth_est is None:
+            depth_est = _render_depth(obj.mesh, T_est, camera.K, height, width)
+          if (target.im_id, g) not in gt_renders:
+            gt_renders[target.im_id, g] = _render_depth(obj.mesh, T_gt, camera.K, height, width)
+          vsd[row, col] = errors.vsd(depth_test, depth_est, gt_renders[target.im_id, g], camera.K,
+                                     obj.diameter, delta=vsd_delta)
+    results.append(TargetErrors(valid, mssd, mspd, vsd))
+  return results
+
+
+def _recalls(target_errors, field, thresholds):
+  errs = [getattr(t, field) for t in target_errors]
+  return [matching.recall(errs, [t.valid for t in target_errors], th) for th in thresholds]
+
+
+def score_results(dataset_dir, results_path, targets_path=None, progress=True) -> dict:
+  """The BOP19 scores of one results csv on a BOP dataset folder; see the module docstring for the keys."""
+  _, dataset, split = parse_results_filename(results_path)
+  targets = bop.read_targets(targets_path or os.path.join(dataset_dir, 'test_targets_bop19.json'))
+  estimates = read_results(results_path)
+  check_times(estimates, results_path)
+  with_vsd = _has_depth(dataset_dir, split, sorted({t.scene_id for t in targets}))
+  target_errors = compute_errors(dataset_dir, split, targets, estimates, with_vsd,
+                                 VSD_DELTAS.get(dataset, errors.VSD_DELTA), progress)
+
+  recall_mssd = _recalls(target_errors, 'mssd', MSSD_THRESHOLDS)
+  recall_mspd = _recalls(target_errors, 'mspd', MSPD_THRESHOLDS)
+  scores = {'AR_MSSD': float(np.mean(recall_mssd)), 'AR_MSPD': float(np.mean(recall_mspd)), 'AR_VSD': None}
+  recall_vsd = None
+  if with_vsd:
+    recall_vsd = [[matching.recall([t.vsd[:, :, i] for t in target_errors], [t.valid for t in target_errors], th)
+                   for th in VSD_THRESHOLDS] for i in range(len(errors.VSD_TAUS))]
+    scores['AR_VSD'] = float(np.mean(recall_vsd))
+  available = [k for k in ('AR_VSD', 'AR_MSSD', 'AR_MSPD') if scores[k] is not None]
+  scores['AR'] = float(np.mean([scores[k] for k in available]))
+  image_times = {}
+  for scene, im, time in zip(estimates.scene_id.tolist(), estimates.im_id.tolist(), estimates.time.tolist()):
+    image_times.setdefault((scene, im), time)
+  times = list(image_times.values())
+  scores.update({
+      'AR_of': [k[3:] for k in available],
+      'recall_MSSD': recall_mssd, 'recall_MSPD': recall_mspd, 'recall_VSD': recall_vsd,
+      'thresholds_MSSD': MSSD_THRESHOLDS.tolist(), 'thresholds_MSPD': MSPD_THRESHOLDS.tolist(),
+      'thresholds_VSD': VSD_THRESHOLDS.tolist(), 'taus_VSD': errors.VSD_TAUS.tolist(),
+      'num_targets': int(sum(int(t.valid.sum()) for t in target_errors)),
+      'num_estimates': int(len(estimates.score)),
+      'time_per_image': float(np.mean(times)) if times and min(times) >= 0 else -1.0,
+  })
+  return scores
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  parser.add_argument('--dataset_dir', required=True, help='BOP dataset folder (models_eval/, test/, camera.json)')
+  parser.add_argument('--results', required=True, help='BOP19 csv named METHOD_DATASET-SPLIT.csv')
+  parser.add_argument('--targets', default=None, help='default: DATASET_DIR/test_targets_bop19.json')
+  args = parser.parse_args(argv)
+  scores = score_results(args.dataset_dir, args.results, args.targets)
+  for key in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD'):
+    print(f'{key:8s} {"absent (no depth images)" if scores[key] is None else format(scores[key], ".4f")}')
+  print(f'targets {scores["num_targets"]}, estimates {scores["num_estimates"]}, '
+        f'time per image {scores["time_per_image"]:.3f} s')
+  print(json.dumps(scores))
+
+
+if __name__ == '__main__':
+  main()

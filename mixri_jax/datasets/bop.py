@@ -1,0 +1,379 @@
+"""BOP datasets: reading every file the evaluation needs, and writing the ones a synthetic test set needs.
+
+Layout (docs/bop_datasets_format.md of the BOP toolkit), under a dataset folder DIR:
+  DIR/camera.json                      width, height, fx, fy, cx, cy, depth_scale
+  DIR/models/obj_{obj_id:06d}.ply      meshes in mm, with DIR/models/models_info.json
+  DIR/models_eval/...                  the same for scoring (uniformly resampled meshes in real datasets)
+  DIR/test_targets_bop19.json          [{scene_id, im_id, obj_id, inst_count}]
+  DIR/{split}/{scene_id:06d}/          scene_gt.json, scene_gt_info.json, scene_camera.json,
+                                       rgb/{im_id:06d}.png|jpg, depth/{im_id:06d}.png,
+                                       mask_visib/{im_id:06d}_{gt_id:06d}.png
+Units: the files hold millimetres; everything read here is in metres (poses, vertices, diameters, symmetry
+offsets, depth) and everything written here is given in metres. Depth pngs are uint16; depth_m =
+png * depth_scale / 1000. A missing or malformed file raises one line that names it.
+
+Boxes ([x, y, w, h], `bbox_obj` and `bbox_visib` of scene_gt_info) hold the pixels x .. x + w - 1, y .. y + h - 1
+(the convention of geometry.camera.crop_map).
+
+Writing a BOP test set (data/make_synthetic.py --kind bop does this):
+  write_model(DIR/models/obj_000001.ply, vertices_m, faces, colours) for each object, also into models_eval/;
+  write_models_info(DIR/models/models_info.json, {obj_id: model_info(vertices_m, symmetries_discrete=...)});
+  write_camera(DIR/camera.json, K, width, height, depth_scale);
+  per scene: write_scene_gt, write_scene_camera, write_scene_gt_info (entries from gt_info(...)),
+  write_rgb, write_depth, write_mask per image and instance;
+  write_targets(DIR/test_targets_bop19.json, targets_from_gt_info(...)).
+"""
+import json
+import os
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import scipy.spatial
+import trimesh
+
+from mixri_jax.geometry.rotations import make_pose
+
+MM = 1e-3  # metres per millimetre
+_LENGTH_KEYS = ('diameter', 'min_x', 'min_y', 'min_z', 'size_x', 'size_y', 'size_z')
+
+
+class GtInstance(NamedTuple):
+  """One annotated object instance of scene_gt.json: obj_id and T_m2c [4, 4] float64, metres."""
+  obj_id: int
+  T_m2c: np.ndarray
+
+
+class Camera(NamedTuple):
+  """One entry of scene_camera.json: K [3, 3] float64 pixels; depth_scale = mm per depth-png unit."""
+  K: np.ndarray
+  depth_scale: float
+
+
+class Target(NamedTuple):
+  """One entry of test_targets_bop19.json: inst_count instances of obj_id to find in image im_id."""
+  scene_id: int
+  im_id: int
+  obj_id: int
+  inst_count: int
+
+
+# ----------------------------------------------------------------------------------------------- paths
+
+def model_path(dataset_dir, obj_id: int, eval_models: bool = False) -> str:
+  """DIR/models[_eval]/obj_{obj_id:06d}.ply."""
+  return os.path.join(dataset_dir, 'models_eval' if eval_models else 'models', f'obj_{obj_id:06d}.ply')
+
+
+def models_info_path(dataset_dir, eval_models: bool = False) -> str:
+  return os.path.join(dataset_dir, 'models_eval' if eval_models else 'models', 'models_info.json')
+
+
+def scene_dir(dataset_dir, split: str, scene_id: int) -> str:
+  return os.path.join(dataset_dir, split, f'{scene_id:06d}')
+
+
+def rgb_path(scene_path, im_id: int) -> str:
+  """The png of image im_id if it exists, else its jpg (BOP datasets use either)."""
+  png = os.path.join(scene_path, 'rgb', f'{im_id:06d}.png')
+  return png if os.path.exists(png) else png[:-4] + '.jpg'
+
+
+def depth_path(scene_path, im_id: int) -> str:
+  return os.path.join(scene_path, 'depth', f'{im_id:06d}.png')
+
+
+def mask_visib_path(scene_path, im_id: int, gt_id: int) -> str:
+  return os.path.join(scene_path, 'mask_visib', f'{im_id:06d}_{gt_id:06d}.png')
+
+
+def scene_ids(dataset_dir, split: str) -> list:
+  """The scene ids present under DIR/split, sorted."""
+  split_dir = os.path.join(dataset_dir, split)
+  if not os.path.isdir(split_dir):
+    raise FileNotFoundError(f'{split_dir}: no such split folder')
+  return sorted(int(name) for name in os.listdir(split_dir) if name.isdigit())
+
+
+# ----------------------------------------------------------------------------------------------- reading
+
+def load_json(path):
+  """The content of a JSON file; a missing or malformed file raises a one-line error naming it."""
+  if not os.path.exists(path):
+    raise FileNotFoundError(f'{path}: no such file')
+  with open(path) as f:
+    try:
+      return json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f'{path}: not valid JSON ({e})') from None
+
+
+def _int_keys(content: dict, path) -> dict:
+  try:
+    return {int(k): v for k, v in content.items()}
+  except (ValueError, AttributeError):
+    raise ValueError(f'{path}: expected an object keyed by integer ids') from None
+
+
+def read_models_info(path) -> dict:
+  """models_info.json -> {obj_id: info} in metres.
+
+  Lengths (diameter, min_*, size_*), the translation of each `symmetries_discrete` 4x4 (16 row-major values)
+  and the `offset` of each `symmetries_continuous` are converted from mm; other keys pass through.
+  """
+  infos = {}
+  for obj_id, info in _int_keys(load_json(path), path).items():
+    info = dict(info)
+    for key in _LENGTH_KEYS:
+      if key in info:
+        info[key] = info[key] * MM
+    if 'symmetries_discrete' in info:
+      info['symmetries_discrete'] = [
+          [v * MM if i in (3, 7, 11) else v for i, v in enumerate(sym)] for sym in info['symmetries_discrete']]
+    if 'symmetries_continuous' in info:
+      info['symmetries_continuous'] = [
+          {'axis': list(sym['axis']), 'offset': [v * MM for v in sym['offset']]}
+          for sym in info['symmetries_continuous']]
+    infos[obj_id] = info
+  return infos
+
+
+def read_model(path):
+  """A BOP model ply -> (vertices [V, 3] float64 metres, faces [F, 3] int64).
+
+  Every vertex of the file is kept in file order (no merging): the BOP errors are maxima over exactly these.
+  """
+  if not os.path.exists(path):
+    raise FileNotFoundError(f'{path}: no such model file')
+  try:
+    mesh = trimesh.load(path, process=False, force='mesh')
+  except Exception as e:  # trimesh raises many types for a broken file
+    raise ValueError(f'{path}: cannot read the mesh ({e})') from None
+  return np.asarray(mesh.vertices, np.float64) * MM, np.asarray(mesh.faces, np.int64)
+
+
+def read_camera(path):
+  """camera.json of a dataset -> (K [3, 3] float64, width, height, depth_scale)."""
+  c = load_json(path)
+  try:
+    K = np.array([[c['fx'], 0.0, c['cx']], [0.0, c['fy'], c['cy']], [0.0, 0.0, 1.0]])
+    return K, int(c['width']), int(c['height']), float(c.get('depth_scale', 1.0))
+  except KeyError as e:
+    raise ValueError(f'{path}: missing key {e}') from None
+
+
+def read_scene_gt(path) -> dict:
+  """scene_gt.json -> {im_id: [GtInstance]} with T_m2c in metres, in the file's order (= gt_id)."""
+  scene = {}
+  for im_id, gts in _int_keys(load_json(path), path).items():
+    try:
+      scene[im_id] = [GtInstance(int(gt['obj_id']), make_pose(
+          np.reshape(np.asarray(gt['cam_R_m2c'], np.float64), (3, 3)),
+          np.asarray(gt['cam_t_m2c'], np.float64).reshape(3) * MM)) for gt in gts]
+    except (KeyError, ValueError) as e:
+      raise ValueError(f'{path}: bad entry for image {im_id} ({e})') from None
+  return scene
+
+
+def read_scene_gt_info(path) -> dict:
+  """scene_gt_info.json -> {im_id: [info dict]} (visib_fract, px_count_*, bbox_obj, bbox_visib), by gt_id."""
+  return _int_keys(load_json(path), path)
+
+
+def read_scene_camera(path) -> dict:
+  """scene_camera.json -> {im_id: Camera}."""
+  cameras = {}
+  for im_id, c in _int_keys(load_json(path), path).items():
+    try:
+      cameras[im_id] = Camera(np.reshape(np.asarray(c['cam_K'], np.float64), (3, 3)),
+                              float(c.get('depth_scale', 1.0)))
+    except (KeyError, ValueError) as e:
+      raise ValueError(f'{path}: bad entry for image {im_id} ({e})') from None
+  return cameras
+
+
+def read_targets(path) -> list:
+  """test_targets_bop19.json -> [Target], in the file's order."""
+  try:
+    return [Target(int(t['scene_id']), int(t['im_id']), int(t['obj_id']), int(t['inst_count']))
+            for t in load_json(path)]
+  except (KeyError, TypeError) as e:
+    raise ValueError(f'{path}: bad target entry ({e})') from None
+
+
+def _read_image(path, flags):
+  if not os.path.exists(path):
+    raise FileNotFoundError(f'{path}: no such image')
+  image = cv2.imread(path, flags)
+  if image is None:
+    raise ValueError(f'{path}: cannot decode the image')
+  return image
+
+
+def read_rgb(path) -> np.ndarray:
+  """A colour image -> [H, W, 3] uint8 RGB (grey images are repeated over the channels)."""
+  image = _read_image(path, cv2.IMREAD_COLOR)
+  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(path, depth_scale: float) -> np.ndarray:
+  """A uint16 depth png -> [H, W] float32 metres (0 = no measurement); depth_scale in mm per unit."""
+  raw = _read_image(path, cv2.IMREAD_UNCHANGED)
+  if raw.ndim != 2:
+    raise ValueError(f'{path}: a depth image must have one channel, not shape {raw.shape}')
+  return (raw.astype(np.float64) * (depth_scale * MM)).astype(np.float32)
+
+
+def read_mask(path) -> np.ndarray:
+  """A mask png -> [H, W] bool (non-zero = inside)."""
+  return _read_image(path, cv2.IMREAD_GRAYSCALE) > 0
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+def write_json(path, content):
+  """Writes JSON as the BOP toolkit does: one entry of a top-level dict (sorted keys) or list per line."""
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  if isinstance(content, dict):
+    items = sorted(content.items(), key=lambda kv: kv[0])
+    lines = [f'  "{k}": {json.dumps(v, sort_keys=True)}' for k, v in items]
+    text = '{\n' + ',\n'.join(lines) + '\n}'
+  elif isinstance(content, list):
+    text = '[\n' + ',\n'.join(f'  {json.dumps(v, sort_keys=True)}' for v in content) + '\n]'
+  else:
+    text = json.dumps(content, sort_keys=True)
+  with open(path, 'w') as f:
+    f.write(text)
+
+
+def write_model(path, vertices, faces, colours=None):
+  """Writes a mesh as a binary ply in mm: vertices [V, 3] metres, faces [F, 3], colours [V, 3|4] uint8 or None."""
+  mesh = trimesh.Trimesh(np.asarray(vertices, np.float64) / MM, np.asarray(faces), process=False,
+                         vertex_colors=colours)
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  mesh.export(path, file_type='ply')
+
+
+def model_info(vertices, symmetries_discrete=(), symmetries_continuous=()) -> dict:
+  """The models_info.json entry of a mesh, in metres (write_models_info converts to mm).
+
+  vertices: [V, 3] metres. symmetries_discrete: 4x4 arrays (metres); symmetries_continuous: {axis, offset}.
+  The diameter is the largest distance between two vertices; both ends lie on the convex hull.
+  """
+  vertices = np.asarray(vertices, np.float64)
+  hull = vertices[scipy.spatial.ConvexHull(vertices).vertices]
+  lo, hi = vertices.min(0), vertices.max(0)
+  info = {'diameter': float(scipy.spatial.distance.pdist(hull).max())}
+  info.update({f'min_{a}': float(v) for a, v in zip('xyz', lo)})
+  info.update({f'size_{a}': float(v) for a, v in zip('xyz', hi - lo)})
+  if len(symmetries_discrete):
+    info['symmetries_discrete'] = [np.asarray(s, np.float64).reshape(16).tolist() for s in symmetries_discrete]
+  if len(symmetries_continuous):
+    info['symmetries_continuous'] = [{'axis': [float(v) for v in s['axis']],
+                                      'offset': [float(v) for v in s['offset']]} for s in symmetries_continuous]
+  return info
+
+
+def write_models_info(path, infos: dict):
+  """{obj_id: model_info(...)} in metres -> models_info.json in mm (the inverse of read_models_info)."""
+  out = {}
+  for obj_id, info in infos.items():
+    info = dict(info)
+    for key in _LENGTH_KEYS:
+      if key in info:
+        info[key] = info[key] / MM
+    if 'symmetries_discrete' in info:
+      info['symmetries_discrete'] = [
+          [v / MM if i in (3, 7, 11) else v for i, v in enumerate(sym)] for sym in info['symmetries_discrete']]
+    if 'symmetries_continuous' in info:
+      info['symmetries_continuous'] = [
+          {'axis': sym['axis'], 'offset': [v / MM for v in sym['offset']]} for sym in info['symmetries_continuous']]
+    out[int(obj_id)] = info
+  write_json(path, out)
+
+
+def write_camera(path, K, width: int, height: int, depth_scale: float = 1.0):
+  """camera.json of a dataset: K [3, 3] pixels, image size, depth_scale (mm per depth-png unit)."""
+  K = np.asarray(K, np.float64)
+  write_json(path, {'cx': K[0, 2], 'cy': K[1, 2], 'depth_scale': depth_scale, 'fx': K[0, 0], 'fy': K[1, 1],
+                    'height': int(height), 'width': int(width)})
+
+
+def write_scene_gt(path, scene_gt: dict):
+  """{im_id: [GtInstance]} (T_m2c in metres) -> scene_gt.json (R row-major, t in mm)."""
+  write_json(path, {int(im_id): [{
+      'cam_R_m2c': np.asarray(gt.T_m2c, np.float64)[:3, :3].reshape(9).tolist(),
+      'cam_t_m2c': (np.asarray(gt.T_m2c, np.float64)[:3, 3] / MM).tolist(),
+      'obj_id': int(gt.obj_id)} for gt in gts] for im_id, gts in scene_gt.items()})
+
+
+def write_scene_camera(path, cameras: dict):
+  """{im_id: Camera} -> scene_camera.json."""
+  write_json(path, {int(im_id): {'cam_K': np.asarray(c.K, np.float64).reshape(9).tolist(),
+                                 'depth_scale': float(c.depth_scale)} for im_id, c in cameras.items()})
+
+
+def _box(mask: np.ndarray) -> list:
+  rows, cols = np.nonzero(mask)
+  if rows.size == 0:
+    return [-1, -1, -1, -1]
+  return [int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1)]
+
+
+def gt_info(mask_all: np.ndarray, mask_visib: np.ndarray, depth_valid: np.ndarray) -> dict:
+  """One scene_gt_info.json entry from masks [H, W] bool.
+
+  mask_all: the object's silhouette rendered alone; mask_visib: its visible part in the scene;
+  depth_valid: where the depth image has a measurement. visib_fract = visible / all pixels (0 if none).
+  """
+  px_all = int(mask_all.sum())
+  px_visib = int(mask_visib.sum())
+  return {'bbox_obj': _box(mask_all), 'bbox_visib': _box(mask_visib), 'px_count_all': px_all,
+          'px_count_valid': int((mask_all & depth_valid).sum()), 'px_count_visib': px_visib,
+          'visib_fract': px_visib / px_all if px_all else 0.0}
+
+
+def write_scene_gt_info(path, scene_gt_info: dict):
+  """{im_id: [gt_info(...)]} -> scene_gt_info.json."""
+  write_json(path, {int(im_id): infos for im_id, infos in scene_gt_info.items()})
+
+
+def targets_from_gt_info(scene_id: int, scene_gt: dict, scene_gt_info: dict, min_visib_fract: float = 0.1):
+  """The BOP19 targets of one scene: per image and object, the number of instances with visib_fract >= min."""
+  targets = []
+  for im_id in sorted(scene_gt):
+    counts = {}
+    for gt, info in zip(scene_gt[im_id], scene_gt_info[im_id]):
+      if info['visib_fract'] >= min_visib_fract:
+        counts[gt.obj_id] = counts.get(gt.obj_id, 0) + 1
+    targets += [Target(scene_id, im_id, obj_id, n) for obj_id, n in sorted(counts.items())]
+  return targets
+
+
+def write_targets(path, targets):
+  """[Target] -> test_targets_bop19.json."""
+  write_json(path, [t._asdict() for t in targets])
+
+
+def _write_image(path, image):
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  if not cv2.imwrite(path, image):
+    raise ValueError(f'{path}: cannot write the image')
+
+
+def write_rgb(path, rgb: np.ndarray):
+  """[H, W, 3] uint8 RGB -> png or jpg (by the extension)."""
+  _write_image(path, cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR))
+
+
+def write_depth(path, depth: np.ndarray, depth_scale: float = 1.0):
+  """[H, W] metres (0 = none) -> uint16 png of round(depth / depth_scale) mm units; raises if it overflows."""
+  units = np.round(np.asarray(depth, np.float64) / (depth_scale * MM))
+  if units.min(initial=0) < 0 or units.max(initial=0) > np.iinfo(np.uint16).max:
+    raise ValueError(f'{path}: depth outside the uint16 range at depth_scale {depth_scale}')
+  _write_image(path, units.astype(np.uint16))
+
+
+def write_mask(path, mask: np.ndarray):
+  """[H, W] bool -> png with 255 inside."""
+  _write_image(path, np.asarray(mask, bool).astype(np.uint8) * 255)
