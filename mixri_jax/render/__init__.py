@@ -1,0 +1,5 @@
+"""Rendering (SPEC 11): `render_scene` gives rgb, exact depth and instance masks of posed meshes."""
+from mixri_jax.render.scene import Render, render_scene
+from mixri_jax.render.shading import Light
+
+__all__ = ['Light', 'Render', 'render_scene']
