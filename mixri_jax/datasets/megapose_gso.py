@@ -1,0 +1,219 @@
+"""MegaPose-GSO as hosted by BOP (bop_toolkit's "BOP-webdataset"): the training layout, read and written.
+
+  ROOT/gso_models.json                         [{"obj_id": int, "gso_id": str}]
+  ROOT/train_pbr_web/key_to_shard.json         {key: shard index}
+  ROOT/train_pbr_web/shard-{index:06d}.tar     per key: rgb.jpg|png, depth.png, camera.json, gt.json,
+                                               gt_info.json, mask.json, mask_visib.json
+  ROOT/models_normalized/{gso_id}/meshes/model.obj   (or ROOT/google_scanned_objects/models_normalized/...)
+
+camera.json: {"cam_K": 9 floats, "depth_scale": mm per depth-png unit}. gt.json: [{"obj_id", "cam_R_m2c" (9,
+row-major), "cam_t_m2c" (mm)}]. gt_info.json: [{"bbox_obj", "bbox_visib", "px_count_all", "px_count_valid",
+"px_count_visib", "visib_fract"}]. mask[_visib].json: {"<instance index>": RLE}, RLE = uncompressed column-major
+COCO run lengths {"counts", "size": [h, w]} (rle_encode). Meshes are normalised (centred, longest side 2)
+and are scaled by MESH_SCALE = 0.1 to metres on loading.
+
+The synthetic generator writes exactly this layout, so real and synthetic data share every line after
+`MegaPoseGSO`.
+"""
+import json
+import os
+
+import numpy as np
+
+from mixri_jax import mesh as mesh_lib
+from mixri_jax.datasets.records import (FormatError, Instance, Scene, decode_image, encode_image,
+                                        iter_tar_samples, load_json, mask_box, parse_json, require,
+                                        rle_decode, rle_encode, write_tar_samples)
+from mixri_jax.geometry.rotations import make_pose
+
+MESH_SCALE = 0.1  # metres per unit of a normalised mesh
+MM = 1e-3
+WEB_DIR = 'train_pbr_web'
+DEPTH_SCALE = 0.1  # mm per depth-png unit, as the BOP-hosted files: uint16 covers 6.5 m in 0.1 mm steps
+
+
+def shard_name(index):
+  return f'shard-{index:06d}.tar'
+
+
+def gso_id(obj_id):
+  """The mesh-folder name of a generated object."""
+  return f'mixri_{obj_id:06d}'
+
+
+# ------------------------------------------------------------------------------------------ one sample
+
+def encode_scene(scene, rgb_extension='.jpg'):
+  """A Scene -> {suffix: bytes}, the members of its key in a shard. Amodal masks are required (mask.json)."""
+  depth_units = np.round(scene.depth / (DEPTH_SCALE * MM))
+  if depth_units.max(initial=0) > np.iinfo(np.uint16).max:
+    raise ValueError(f'{scene.key}: depth beyond {np.iinfo(np.uint16).max * DEPTH_SCALE * MM:.1f} m')
+  gt, gt_info, masks, masks_visib = [], [], {}, {}
+  for index, instance in enumerate(scene.instances):
+    gt.append({'obj_id': int(instance.obj_id),
+               'cam_R_m2c': np.asarray(instance.T_m2c)[:3, :3].reshape(9).tolist(),
+               'cam_t_m2c': (np.asarray(instance.T_m2c)[:3, 3] / MM).tolist()})
+    px_all, px_visib = int(instance.mask.sum()), int(instance.mask_visib.sum())
+    gt_info.append({'bbox_obj': list(mask_box(instance.mask)), 'bbox_visib': list(mask_box(instance.mask_visib)),
+                    'px_count_all': px_all, 'px_count_valid': int((instance.mask & (scene.depth > 0)).sum()),
+                    'px_count_visib': px_visib, 'visib_fract': px_visib / px_all if px_all else 0.0})
+    masks[str(index)] = rle_encode(instance.mask)
+    masks_visib[str(index)] = rle_encode(instance.mask_visib)
+
+  def as_json(content):
+    return json.dumps(content).encode()
+
+  return {f'rgb{rgb_extension}': encode_image(scene.rgb, rgb_extension),
+          'depth.png': encode_image(depth_units.astype(np.uint16), '.png'),
+          'camera.json': as_json({'cam_K': np.asarray(scene.K).reshape(9).tolist(), 'depth_scale': DEPTH_SCALE}),
+          'gt.json': as_json(gt), 'gt_info.json': as_json(gt_info),
+          'mask.json': as_json(masks), 'mask_visib.json': as_json(masks_visib)}
+
+
+def _decode_masks(data, count, source):
+  masks = parse_json(data, source)
+  return [_decode_rle(require(masks, str(index), source), source) for index in range(count)]
+
+
+def _decode_rle(rle, source):
+  try:
+    return rle_decode(rle)
+  except (KeyError, TypeError, ValueError) as error:
+    raise FormatError(f'{source}: bad RLE mask ({error})') from None
+
+
+def decode_scene(key, sample, source, amodal_masks=False):
+  """The members of one key -> Scene (metres). source names the shard in errors; amodal_masks also decodes
+  mask.json (prepare does not need it)."""
+  def member(suffix):
+    if suffix not in sample:
+      raise FormatError(f'{source}: sample {key} has no {suffix}')
+    return sample[suffix]
+
+  where = f'{source}:{key}'
+  camera = parse_json(member('camera.json'), f'{where}.camera.json')
+  K = np.asarray(require(camera, 'cam_K', f'{where}.camera.json'), np.float64).reshape(3, 3)
+  depth_scale = float(require(camera, 'depth_scale', f'{where}.camera.json'))
+  rgb_suffix = 'rgb.jpg' if 'rgb.jpg' in sample else 'rgb.png'
+  rgb = decode_image(member(rgb_suffix), f'{where}.{rgb_suffix}')
+  depth = decode_image(member('depth.png'), f'{where}.depth.png', unchanged=True)
+  depth = (depth.astype(np.float64) * depth_scale * MM).astype(np.float32)
+  gts = parse_json(member('gt.json'), f'{where}.gt.json')
+  infos = parse_json(member('gt_info.json'), f'{where}.gt_info.json')
+  if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
+    raise FormatError(f'{where}: gt.json and gt_info.json must be lists of equal length')
+  masks_visib = _decode_masks(member('mask_visib.json'), len(gts), f'{where}.mask_visib.json')
+  masks = _decode_masks(member('mask.json'), len(gts), f'{where}.mask.json') if amodal_masks else [None] * len(gts)
+  instances = []
+  for gt, info, mask_visib, mask in zip(gts, infos, masks_visib, masks):
+    rotation = np.asarray(require(gt, 'cam_R_m2c', f'{where}.gt.json'), np.float64).reshape(3, 3)
+    translation = np.asarray(require(gt, 'cam_t_m2c', f'{where}.gt.json'), np.float64).reshape(3) * MM
+    instances.append(Instance(obj_id=int(require(gt, 'obj_id', f'{where}.gt.json')),
+                              T_m2c=make_pose(rotation, translation), mask_visib=mask_visib,
+                              visib_fract=float(require(info, 'visib_fract', f'{where}.gt_info.json')),
+                              mask=mask))
+  return Scene(key=key, rgb=rgb, depth=depth, K=K, instances=instances)
+
+
+# ------------------------------------------------------------------------------------------ writing
+
+def write_shard(root, index, scenes, rgb_extension='.jpg'):
+  """Writes ROOT/train_pbr_web/shard-{index}.tar from Scenes, atomically (temp file, then rename)."""
+  path = os.path.join(root, WEB_DIR, shard_name(index))
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  write_tar_samples(path + '.tmp', [(scene.key, encode_scene(scene, rgb_extension)) for scene in scenes])
+  os.replace(path + '.tmp', path)
+
+
+def write_key_to_shard(root, key_to_shard):
+  """ROOT/train_pbr_web/key_to_shard.json from {key: shard index}."""
+  path = os.path.join(root, WEB_DIR, 'key_to_shard.json')
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path + '.tmp', 'w') as f:
+    json.dump(dict(sorted(key_to_shard.items())), f)
+  os.replace(path + '.tmp', path)
+
+
+def write_models(root, meshes):
+  """{obj_id: Mesh (metres)} -> normalised OBJ meshes (x 1 / MESH_SCALE) and ROOT/gso_models.json."""
+  for obj_id, mesh in meshes.items():
+    folder = os.path.join(root, 'models_normalized', gso_id(obj_id), 'meshes')
+    os.makedirs(folder, exist_ok=True)
+    normalised = mesh_lib.Mesh(**{**mesh.__dict__, 'vertices': mesh.vertices / np.float32(MESH_SCALE)})
+    mesh_lib.save_mesh(normalised, os.path.join(folder, 'model.obj'))
+  path = os.path.join(root, 'gso_models.json')
+  existing = {row['obj_id']: row['gso_id'] for row in load_json(path)} if os.path.exists(path) else {}
+  existing.update({int(obj_id): gso_id(obj_id) for obj_id in meshes})
+  with open(path, 'w') as f:
+    json.dump([{'obj_id': k, 'gso_id': v} for k, v in sorted(existing.items())], f)
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+def _first_existing(paths):
+  for path in paths:
+    if os.path.exists(path):
+      return path
+  return paths[0]
+
+
+class MegaPoseGSO:
+  """Reader of a MegaPose-GSO dataset at `root`; `models_dir` overrides where models_normalized/ lies.
+
+  shards: sorted shard indices; iter_shard(i) yields its Scenes in file order (one sequential read);
+  read(key) returns one Scene; mesh_path(obj_id) / load_mesh(obj_id) give its model (metres).
+  """
+
+  def __init__(self, root, models_dir=None):
+    self.root = root
+    self.web_dir = os.path.join(root, WEB_DIR) if os.path.isdir(os.path.join(root, WEB_DIR)) else root
+    key_to_shard = load_json(os.path.join(self.web_dir, 'key_to_shard.json'))
+    if not isinstance(key_to_shard, dict):
+      raise FormatError(f'{os.path.join(self.web_dir, "key_to_shard.json")}: expected {{key: shard index}}')
+    self.key_to_shard = {key: int(index) for key, index in key_to_shard.items()}
+    self.shards = sorted(set(self.key_to_shard.values()))
+    models_path = os.path.join(root, 'gso_models.json')
+    self.objects = {int(require(row, 'obj_id', models_path)): str(require(row, 'gso_id', models_path))
+                    for row in load_json(models_path)}
+    self.models_dir = models_dir or _first_existing([
+        os.path.join(root, 'models_normalized'), os.path.join(root, 'google_scanned_objects', 'models_normalized')])
+
+  def shard_path(self, index):
+    return os.path.join(self.web_dir, shard_name(index))
+
+  def shard_keys(self, index):
+    """The keys key_to_shard.json assigns to shard `index`, sorted."""
+    return sorted(key for key, shard in self.key_to_shard.items() if shard == index)
+
+  def iter_shard(self, index, amodal_masks=False):
+    """Yields the Scenes of shard `index`; a shard that lacks keys of key_to_shard.json is a FormatError."""
+    path = self.shard_path(index)
+    if not os.path.exists(path):
+      raise FormatError(f'{path}: no such shard')
+    expected = set(self.shard_keys(index))
+    seen = set()
+    for key, sample in iter_tar_samples(path):
+      seen.add(key)
+      yield decode_scene(key, sample, path, amodal_masks)
+    if expected - seen:
+      raise FormatError(f'{path}: {len(expected - seen)} keys of key_to_shard.json missing, e.g. '
+                        f'{sorted(expected - seen)[0]} (truncated shard?)')
+
+  def read(self, key, amodal_masks=False):
+    """One Scene by key (reads through its shard: use iter_shard for whole shards)."""
+    if key not in self.key_to_shard:
+      raise KeyError(f'{os.path.join(self.web_dir, "key_to_shard.json")}: no key {key!r}')
+    path = self.shard_path(self.key_to_shard[key])
+    for sample_key, sample in iter_tar_samples(path):
+      if sample_key == key:
+        return decode_scene(key, sample, path, amodal_masks)
+    raise FormatError(f'{path}: no sample {key}')
+
+  def mesh_path(self, obj_id):
+    if obj_id not in self.objects:
+      raise FormatError(f'{os.path.join(self.root, "gso_models.json")}: no object {obj_id}')
+    return os.path.join(self.models_dir, self.objects[obj_id], 'meshes', 'model.obj')
+
+  def load_mesh(self, obj_id):
+    """The model of `obj_id` in metres (a missing file is a one-line error naming it)."""
+    return mesh_lib.load_mesh(self.mesh_path(obj_id), scale=MESH_SCALE)

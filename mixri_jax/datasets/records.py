@@ -1,0 +1,155 @@
+"""The scene record every training-data reader returns, so that everything after the reader is shared.
+
+Readers: `megapose_gso` (MegaPose-GSO as hosted by BOP; also what the synthetic generator writes) and
+`gso_1m` (MegaPose's original gso_1M). Units are the project's: metres, T_m2c, OpenCV pixels.
+"""
+import dataclasses
+import io
+import json
+import tarfile
+
+import cv2
+import numpy as np
+
+
+class FormatError(ValueError):
+  """Bad input data; the message is one line that starts with the offending file."""
+
+
+@dataclasses.dataclass
+class Instance:
+  """One object in a scene.
+
+  obj_id: dataset object id; T_m2c: [4, 4] float64, metres; mask_visib: [H, W] bool, the visible pixels;
+  visib_fract: visible / all projected pixels in [0, 1]; mask: [H, W] bool amodal mask, or None where the
+  layout has none.
+  """
+  obj_id: int
+  T_m2c: np.ndarray
+  mask_visib: np.ndarray
+  visib_fract: float
+  mask: np.ndarray | None = None
+
+  @property
+  def bbox_visib(self):
+    """(x, y, w, h) of the visible mask in BOP's convention (integer pixels), (-1, -1, -1, -1) if empty."""
+    return mask_box(self.mask_visib)
+
+
+@dataclasses.dataclass
+class Scene:
+  """One training image: key (unique in its dataset), rgb [H, W, 3] uint8, depth [H, W] float32 metres (0 = no
+  measurement), K [3, 3] float64 and its instances."""
+  key: str
+  rgb: np.ndarray
+  depth: np.ndarray
+  K: np.ndarray
+  instances: list
+
+
+def mask_box(mask):
+  """BOP box (x, y, w, h) holding every True pixel of `mask` [H, W]; (-1, -1, -1, -1) if there is none."""
+  rows = np.flatnonzero(mask.any(axis=1))
+  cols = np.flatnonzero(mask.any(axis=0))
+  if len(rows) == 0:
+    return (-1, -1, -1, -1)
+  return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+
+
+def require(mapping, key, source):
+  """mapping[key], or a FormatError naming `source` when the key is missing or `mapping` is not a dict."""
+  if not isinstance(mapping, dict) or key not in mapping:
+    raise FormatError(f'{source}: missing required key {key!r}')
+  return mapping[key]
+
+
+def parse_json(data, source):
+  """Decodes JSON bytes/str; FormatError naming `source` if it is not valid JSON."""
+  try:
+    return json.loads(data)
+  except (UnicodeDecodeError, json.JSONDecodeError) as error:
+    raise FormatError(f'{source}: invalid JSON ({error})') from None
+
+
+def load_json(path):
+  """Reads a JSON file; FormatError naming it if it is missing or invalid."""
+  try:
+    with open(path, 'rb') as f:
+      return parse_json(f.read(), path)
+  except FileNotFoundError:
+    raise FormatError(f'{path}: no such file') from None
+
+
+def decode_image(data, source, unchanged=False):
+  """PNG/JPEG bytes -> [H, W, 3] uint8 RGB, or with `unchanged` the stored array as is (16-bit depth, ids)."""
+  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if unchanged else cv2.IMREAD_COLOR)
+  if image is None:
+    raise FormatError(f'{source}: cannot decode image')
+  return image if unchanged else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def encode_image(image, extension):
+  """[H, W, 3] uint8 RGB (or a 2-D uint8/uint16 array) -> bytes of a '.png' or '.jpg' file."""
+  if image.ndim == 3:
+    image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+  params = [cv2.IMWRITE_JPEG_QUALITY, 95] if extension == '.jpg' else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+  ok, data = cv2.imencode(extension, image, params)
+  if not ok:
+    raise ValueError(f'cannot encode an image of shape {image.shape} as {extension}')
+  return data.tobytes()
+
+
+def iter_tar_samples(path):
+  """Yields (key, {suffix: bytes}) for each webdataset sample of a tar, in file order; the key is a member's
+  name up to its first dot ('000001_000002.rgb.jpg' -> '000001_000002', suffix 'rgb.jpg').
+
+  A truncated or corrupt tar raises FormatError naming the file (tarfile reads lazily, so this is detected on
+  the member that is cut).
+  """
+  key, sample = None, {}
+  try:
+    with tarfile.open(path, 'r:') as tar:
+      for member in tar:
+        if not member.isfile():
+          continue
+        name = member.name.rsplit('/', 1)[-1]
+        member_key, _, suffix = name.partition('.')
+        if member_key != key and sample:
+          yield key, sample
+          sample = {}
+        key = member_key
+        sample[suffix] = tar.extractfile(member).read()
+  except (tarfile.TarError, EOFError, OSError) as error:
+    raise FormatError(f'{path}: truncated or corrupt tar ({error})') from None
+  if sample:
+    yield key, sample
+
+
+def write_tar_samples(path, samples):
+  """Writes [(key, {suffix: bytes})] as an uncompressed webdataset tar at `path` (members key.suffix)."""
+  with tarfile.open(path, 'w') as tar:
+    for key, files in samples:
+      for suffix, data in files.items():
+        info = tarfile.TarInfo(f'{key}.{suffix}')
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+
+
+def rle_encode(mask):
+  """[H, W] bool -> uncompressed COCO RLE {"counts": run lengths, column-major, starting with a run of False
+  (possibly 0), "size": [H, W]}, as BOP's mask JSON files and CNOS detections."""
+  flat = np.asarray(mask, bool).ravel(order='F')
+  changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+  runs = np.diff(np.concatenate([[0], changes, [flat.size]]))
+  counts = ([0] if flat.size and flat[0] else []) + runs.tolist()
+  return {'counts': counts, 'size': [int(mask.shape[0]), int(mask.shape[1])]}
+
+
+def rle_decode(rle):
+  """The inverse of rle_encode: {"counts", "size": [H, W]} -> [H, W] bool; ValueError if the runs do not fill it."""
+  height, width = (int(v) for v in rle['size'])
+  counts = np.asarray(rle['counts'], np.int64)
+  if counts.sum() != height * width or (counts < 0).any():
+    raise ValueError(f'run lengths sum to {counts.sum()}, not {height} x {width}')
+  values = np.arange(len(counts)) % 2 == 1
+  return np.repeat(values, counts).reshape((height, width), order='F')
