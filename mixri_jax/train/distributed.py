@@ -1,0 +1,98 @@
+"""Several processes, one device mesh: joining the processes, the 'data' mesh, and global batches.
+
+A run spans every device of every process. Each process loads its own slice of the global batch (the loader
+contract: process p holds rows [p * B / P, (p + 1) * B / P)) and the slices become one global array sharded on
+the mesh's 'data' axis; parameters are replicated. Nothing here depends on the number of devices except how the
+rows are laid out, so the losses of a run do not either.
+"""
+import os
+
+import jax
+import ml_collections
+import numpy as np
+from absl import logging
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+# Managed launchers whose variables jax.distributed.initialize() reads by itself, with their world-size variable.
+_LAUNCHER_WORLD_SIZE = ('SLURM_NTASKS', 'OMPI_COMM_WORLD_SIZE')
+
+
+def _process_settings(dist: ml_collections.ConfigDict) -> dict | None:
+  """The arguments for jax.distributed.initialize, or None for a single-process run.
+
+  In order: the config (`--config.distributed.*`), then JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+  JAX_PROCESS_ID, then a SLURM or Open MPI job of more than one task (JAX reads those variables itself).
+  """
+  if dist.num_processes > 1:
+    if not dist.coordinator_address:
+      raise ValueError('distributed.num_processes > 1 needs distributed.coordinator_address (host:port)')
+    return dict(coordinator_address=dist.coordinator_address, num_processes=dist.num_processes,
+                process_id=dist.process_id)
+  if int(os.environ.get('JAX_NUM_PROCESSES', '1')) > 1:
+    return dict(coordinator_address=os.environ['JAX_COORDINATOR_ADDRESS'],
+                num_processes=int(os.environ['JAX_NUM_PROCESSES']),
+                process_id=int(os.environ['JAX_PROCESS_ID']))
+  if any(int(os.environ.get(name, '1')) > 1 for name in _LAUNCHER_WORLD_SIZE):
+    return {}
+  return None
+
+
+def initialize(dist: ml_collections.ConfigDict) -> None:
+  """Joins this process to the others of the run, when the config or the environment says there are several.
+
+  Must run before anything touches a JAX backend. On CPU the cross-process collectives are gloo's (JAX 0.10's
+  default for `jax_cpu_collectives_implementation`), so several local processes need no extra set-up.
+  """
+  settings = _process_settings(dist)
+  if settings is None or jax.distributed.is_initialized():
+    return
+  jax.distributed.initialize(**settings)
+  logging.info('process %d of %d, %d local of %d devices', jax.process_index(), jax.process_count(),
+               jax.local_device_count(), jax.device_count())
+
+
+def data_mesh() -> Mesh:
+  """A 1-D mesh named 'data' over every device of every process, process 0's devices first.
+
+  The axis is Auto, not jax.make_mesh's default Explicit: in a data-parallel step only the step's inputs and
+  outputs need a sharding (batch on 'data', the rest replicated), and the model, written without sharding in
+  mind, reshapes and vmaps over the batch axis (references folded into the batch for the encoder, points or
+  frames folded in the mixer). Explicit axes would make every such op carry and check a sharding type and
+  reject the ambiguous ones; Auto lets XLA's partitioner propagate the batch sharding and insert the gradient
+  all-reduce, with the same numbers as one device.
+  """
+  devices = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
+  mesh = jax.make_mesh((len(devices),), ('data',), axis_types=(AxisType.Auto,), devices=devices)
+  owners = [d.process_index for d in mesh.devices.flat]
+  if owners != sorted(owners):
+    raise RuntimeError(f'the data mesh interleaves processes ({owners}): the batch slices would be misplaced')
+  return mesh
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+  """The same full value on every device (parameters, optimiser state, metrics)."""
+  return NamedSharding(mesh, PartitionSpec())
+
+
+def data_sharded(mesh: Mesh) -> NamedSharding:
+  """Leading (batch) axis split over 'data', the other axes whole."""
+  return NamedSharding(mesh, PartitionSpec('data'))
+
+
+def check_batch_size(batch_size: int, mesh: Mesh) -> None:
+  """Raises unless the global batch splits evenly over the processes and the devices."""
+  if batch_size % mesh.devices.size or batch_size % jax.process_count():
+    raise ValueError(f'batch_size {batch_size} does not split over {mesh.devices.size} devices in '
+                     f'{jax.process_count()} processes; pick a multiple of {mesh.devices.size}')
+
+
+def global_batch(local_batch: dict, mesh: Mesh) -> dict:
+  """This process's slice of a batch ({key: [B / P, ...] array}) -> the global batch, sharded on 'data'."""
+  sharding = data_sharded(mesh)
+
+  def assemble(local):
+    local = np.asarray(local)
+    global_shape = (local.shape[0] * jax.process_count(),) + local.shape[1:]
+    return jax.make_array_from_process_local_data(sharding, local, global_shape)
+
+  return {key: assemble(value) for key, value in local_batch.items()}

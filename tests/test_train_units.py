@@ -1,0 +1,119 @@
+"""The trainer's parts that need no model: schedules, the optimiser, checkpoint fallback, metrics, process set-up."""
+import logging
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mixri_jax.config import load_config
+from mixri_jax.train import checkpoints, distributed
+from mixri_jax.train.metrics import MetricsWriter, read_metrics
+from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
+from mixri_jax.train.state import TrainState
+
+CONFIGS = os.path.join(os.path.dirname(__file__), '..', 'configs')
+
+
+def _optim(**overrides):
+  return load_config(os.path.join(CONFIGS, 'paper.py'), {f'optim.{k}': v for k, v in overrides.items()}).optim
+
+
+def test_paper_schedule_warms_up_linearly_then_stays_constant():
+  schedule = learning_rate_schedule(_optim(), total_steps=600_000)
+  np.testing.assert_allclose([schedule(s) for s in (0, 99, 199, 200, 599_999)],
+                             [1e-4 / 200, 1e-4 / 2, 1e-4, 1e-4, 1e-4], rtol=1e-6)
+
+
+@pytest.mark.parametrize('name, middle', [('cosine', 0.5), ('linear', 0.5)])
+def test_decaying_schedules_reach_zero_at_the_last_step(name, middle):
+  schedule = learning_rate_schedule(_optim(schedule=name, warmup_steps=10), total_steps=110)
+  np.testing.assert_allclose([schedule(10), schedule(60), schedule(110)], [1e-4, middle * 1e-4, 0.0], atol=1e-12)
+
+
+def test_unknown_schedule_is_refused():
+  with pytest.raises(ValueError, match='optim.schedule'):
+    learning_rate_schedule(_optim(schedule='step'), total_steps=10)
+
+
+def test_adamw_matches_the_torch_update_and_clipping_bounds_the_gradient():
+  params = {'w': jnp.array([1.0, -2.0])}
+  grads = {'w': jnp.array([30.0, 40.0])}  # norm 50
+  adamw = make_optimizer(_optim(), lambda step: 1e-4)
+  updates, _ = adamw.update(grads, adamw.init(params), params)
+  # torch.optim.AdamW's first step: -lr * (g / (|g| + eps) + wd * p), bias corrections cancelling.
+  np.testing.assert_allclose(updates['w'], -1e-4 * (np.sign([30.0, 40.0]) + 5e-4 * np.array([1.0, -2.0])),
+                             rtol=1e-5)
+  clipped = make_optimizer(_optim(grad_clip_norm=1.0), lambda step: 1e-4)
+  _, (_, (adam_state, *_)) = clipped.update(grads, clipped.init(params), params)
+  # Adam's first moment after one step is (1 - b1) g: g arrived clipped to norm 1.
+  np.testing.assert_allclose(adam_state.mu['w'], 0.1 * np.array([0.6, 0.8]), rtol=1e-5)
+
+
+def _state(value):
+  return TrainState(step=jnp.asarray(value, jnp.int32), params={'w': jnp.full((64, 8), float(value))},
+                    opt_state=(jnp.zeros(3),), rng=jax.random.PRNGKey(value))
+
+
+# A failed read leaves orbax's per-array coroutines unawaited; that is orbax's noise, not a fault of the test.
+@pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
+def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, caplog):
+  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  for step in (3, 6):
+    checkpoints.save(manager, _state(step))
+  manager.wait_until_finished()
+  assert checkpoints.restore_latest(manager, jax.eval_shape(lambda: _state(0)))[1] == 6
+  for root, _, files in os.walk(tmp_path / 'checkpoints' / '6' / 'state'):
+    for name in files:  # every file of the newest checkpoint cut to half its length
+      path = os.path.join(root, name)
+      os.truncate(path, os.path.getsize(path) // 2)
+  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  with caplog.at_level(logging.WARNING):
+    state, next_batch = checkpoints.restore_latest(manager, jax.eval_shape(lambda: _state(0)))
+  assert next_batch == 3 and int(state.step) == 3 and float(state.params['w'][0, 0]) == 3.0
+  assert 'checkpoint 6' in caplog.text and 'cannot be restored' in caplog.text
+  assert manager.all_steps() == [3] and (tmp_path / 'checkpoints_unreadable' / '6').is_dir()
+  checkpoints.save(manager, _state(6))  # the resumed run can save step 6 again
+  manager.wait_until_finished()
+  assert manager.all_steps() == [3, 6]
+
+
+@pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
+def test_no_readable_checkpoint_stops_instead_of_starting_over(tmp_path):
+  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  checkpoints.save(manager, _state(3))
+  manager.wait_until_finished()
+  other_shapes = jax.eval_shape(lambda: _state(0)._replace(params={'w': jnp.zeros((5, 5))}))
+  with pytest.raises(RuntimeError, match='does the config match'):
+    checkpoints.restore_latest(manager, other_shapes)
+  assert manager.all_steps() == [3]
+
+
+def test_metrics_of_a_resumed_run_replace_those_after_its_checkpoint(tmp_path):
+  writer = MetricsWriter(str(tmp_path), resume_step=0)
+  for step in range(1, 6):
+    writer.write(step, {'loss': 1.0 / step})
+  writer.write(6, {})
+  writer = MetricsWriter(str(tmp_path), resume_step=3)
+  writer.write(4, {'loss': float('nan')})
+  assert [(r['step'], r['loss']) for r in read_metrics(str(tmp_path))] == [(1, 1.0), (2, 0.5), (3, 1 / 3), (4, None)]
+
+
+def test_process_settings_come_from_the_config_then_the_environment(monkeypatch):
+  dist = load_config(os.path.join(CONFIGS, 'tiny.py')).distributed
+  for name in ('JAX_NUM_PROCESSES', 'SLURM_NTASKS', 'OMPI_COMM_WORLD_SIZE'):
+    monkeypatch.delenv(name, raising=False)
+  assert distributed._process_settings(dist) is None
+  monkeypatch.setenv('JAX_COORDINATOR_ADDRESS', 'host:1234')
+  monkeypatch.setenv('JAX_NUM_PROCESSES', '4')
+  monkeypatch.setenv('JAX_PROCESS_ID', '2')
+  assert distributed._process_settings(dist) == dict(coordinator_address='host:1234', num_processes=4,
+                                                     process_id=2)
+  with dist.unlocked():
+    dist.update(coordinator_address='10.0.0.1:9999', num_processes=2, process_id=1)
+  assert distributed._process_settings(dist)['coordinator_address'] == '10.0.0.1:9999'
+  monkeypatch.delenv('JAX_NUM_PROCESSES')
+  monkeypatch.setenv('SLURM_NTASKS', '8')
+  dist.num_processes = 1
+  assert distributed._process_settings(dist) == {}
