@@ -1,0 +1,97 @@
+"""CNOS-format detections (BOP's default detections for unseen objects): a JSON list of
+{scene_id, image_id, category_id, bbox, score, time, segmentation}.
+
+- category_id is the BOP obj_id; bbox is [x, y, w, h] in pixels holding the columns x .. x + w - 1 and rows
+  y .. y + h - 1 (as pycocotools' bbox of a mask); time is the detector's seconds for the whole image.
+- segmentation is an uncompressed COCO RLE, {counts: [int], size: [H, W]}: run lengths of the mask flattened in
+  column-major (Fortran) order, alternating 0-runs and 1-runs and starting with a 0-run (of length 0 when the
+  first pixel is set), exactly as bop_toolkit's pycoco_utils.binary_mask_to_rle writes it.
+"""
+import json
+import os
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Detection(NamedTuple):
+  """One detection: bbox [4] float64 pixels (x, y, w, h); mask [H, W] bool or None when the file has none."""
+  scene_id: int
+  im_id: int
+  obj_id: int
+  bbox: np.ndarray
+  score: float
+  time: float
+  mask: np.ndarray | None
+
+
+def rle_encode(mask: np.ndarray) -> dict:
+  """[H, W] bool -> {'counts': [int], 'size': [H, W]} (uncompressed, column-major, starting with zeros)."""
+  mask = np.asarray(mask, bool)
+  flat = mask.ravel(order='F')
+  if flat.size == 0:
+    return {'counts': [], 'size': list(mask.shape)}
+  changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+  bounds = np.concatenate([[0], changes, [flat.size]])
+  counts = np.diff(bounds).tolist()
+  if flat[0]:
+    counts = [0] + counts
+  return {'counts': counts, 'size': [int(mask.shape[0]), int(mask.shape[1])]}
+
+
+def rle_decode(rle: dict) -> np.ndarray:
+  """{'counts': [int], 'size': [H, W]} -> [H, W] bool. Raises ValueError for compressed (string) counts or
+  counts that do not add up to H x W."""
+  counts = rle['counts']
+  height, width = (int(v) for v in rle['size'])
+  if isinstance(counts, str):
+    raise ValueError('compressed (string) RLE counts are not supported; expected a list of run lengths')
+  counts = np.asarray(counts, np.int64)
+  if counts.sum() != height * width or (counts < 0).any():
+    raise ValueError(f'RLE run lengths add up to {counts.sum()}, not {height} x {width}')
+  values = np.arange(len(counts)) % 2 == 1  # runs alternate 0, 1, 0, ...
+  return np.repeat(values, counts).reshape((height, width), order='F')
+
+
+def bbox_of_mask(mask: np.ndarray) -> list:
+  """[x, y, w, h] of the set pixels of a [H, W] bool mask (w, h count pixels); [0, 0, 0, 0] if empty."""
+  rows, cols = np.nonzero(mask)
+  if rows.size == 0:
+    return [0, 0, 0, 0]
+  return [int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1)]
+
+
+def read_detections(path, with_masks: bool = True) -> list:
+  """A CNOS detections JSON -> [Detection] in the file's order (masks decoded unless with_masks is False)."""
+  if not os.path.exists(path):
+    raise FileNotFoundError(f'{path}: no such detections file')
+  with open(path) as f:
+    try:
+      entries = json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f'{path}: not valid JSON ({e})') from None
+  detections = []
+  for index, d in enumerate(entries):
+    try:
+      segmentation = d.get('segmentation') or None
+      mask = rle_decode(segmentation) if with_masks and segmentation else None
+      detections.append(Detection(int(d['scene_id']), int(d['image_id']), int(d['category_id']),
+                                  np.asarray(d['bbox'], np.float64).reshape(4), float(d['score']),
+                                  float(d.get('time', -1.0)), mask))
+    except (KeyError, ValueError, TypeError) as e:
+      raise ValueError(f'{path}: detection {index}: {e}') from None
+  return detections
+
+
+def write_detections(path, detections):
+  """[Detection] -> CNOS JSON (one detection per line); the mask, when present, is RLE-encoded."""
+  lines = []
+  for d in detections:
+    entry = {'scene_id': int(d.scene_id), 'image_id': int(d.im_id), 'category_id': int(d.obj_id),
+             'bbox': [float(v) for v in d.bbox], 'score': float(d.score), 'time': float(d.time)}
+    if d.mask is not None:
+      entry['segmentation'] = rle_encode(d.mask)
+    lines.append(json.dumps(entry))
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, 'w') as f:
+    f.write('[\n' + ',\n'.join(f'  {line}' for line in lines) + '\n]\n')

@@ -1,0 +1,55 @@
+"""The pose from the predicted 2D-3D matches: RANSAC + SQPnP (paper 3.6, SPEC 7).
+
+Points whose predicted occlusion probability sigmoid(occ_logit) exceeds tau_occ are dropped; the rest go to
+cv2.solvePnPRansac with cv2.SOLVEPNP_SQPNP (minimal samples, then a refit on the inliers) in the crop camera
+K' = M K, so the pose is directly the pose in the original camera. Too few points or a failed solve give None:
+the caller counts and skips that detection.
+"""
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+
+class PoseResult(NamedTuple):
+  """T_m2c [4, 4] float64 (metres); inlier_ratio = inliers / points used; num_points used; num_inliers."""
+  T_m2c: np.ndarray
+  inlier_ratio: float
+  num_points: int
+  num_inliers: int
+
+
+def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float = 8.0, iters: int = 200,
+               min_points: int = 6, confidence: float = 0.999, seed: int = 0):
+  """RANSAC + SQPnP on the visible matches.
+
+  points: [N, 3] p_k, object frame, metres; uv: [N, 2] u_{0,k}, pixels of the camera K (crop pixels with K');
+  occ_prob: [N] sigmoid(occ_logit), a point is used where occ_prob <= tau_occ (tau_occ = 1 keeps all);
+  K: [3, 3]; reproj_px: RANSAC inlier threshold, pixels; iters: RANSAC iterations; min_points: fewest usable
+  points (never below 4, which OpenCV's RANSAC requires); seed: OpenCV's RNG, so a solve is reproducible.
+  Returns PoseResult, or None when fewer than min_points are usable, the solve fails, or the pose puts the
+  object behind the camera. Never raises for such a detection.
+  """
+  points = np.asarray(points, np.float64).reshape(-1, 3)
+  uv = np.asarray(uv, np.float64).reshape(-1, 2)
+  use = (np.asarray(occ_prob, np.float64).reshape(-1) <= tau_occ)
+  use &= np.isfinite(points).all(1) & np.isfinite(uv).all(1)
+  if use.sum() < max(min_points, 4):
+    return None
+  object_points, image_points = points[use], uv[use]
+  cv2.setRNGSeed(seed)
+  try:
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        object_points, image_points, np.asarray(K, np.float64), None, iterationsCount=int(iters),
+        reprojectionError=float(reproj_px), confidence=confidence, flags=cv2.SOLVEPNP_SQPNP)
+  except cv2.error:  # degenerate configurations (e.g. all points on a line) raise inside OpenCV
+    return None
+  if not ok or inliers is None or len(inliers) == 0 or not np.isfinite(tvec).all():
+    return None
+  T = np.eye(4)
+  T[:3, :3] = cv2.Rodrigues(rvec)[0]
+  T[:3, 3] = tvec.reshape(3)
+  if T[2, 3] <= 0:
+    return None
+  num_points = int(use.sum())
+  return PoseResult(T, len(inliers) / num_points, num_points, int(len(inliers)))
