@@ -1,0 +1,176 @@
+"""Training-data layouts: two-scene fixtures in MegaPose-GSO (BOP) and gso_1M layouts round-trip; bad input
+gives one-line errors that name the file."""
+import io
+import json
+import os
+import tarfile
+
+import numpy as np
+import pytest
+
+from mixri_jax import mesh as mesh_lib
+from mixri_jax.datasets import gso_1m, megapose_gso, objects, records
+from mixri_jax.geometry.rotations import invert_pose, make_pose, matrix_to_quaternion, random_rotation
+
+HEIGHT, WIDTH = 30, 40
+
+
+def _fixture_scenes(seed=0):
+  """Two scenes of two and one instances with random poses, masks, depth and colours."""
+  rng = np.random.default_rng(seed)
+  result = []
+  for index, obj_ids in enumerate([(1, 2), (2,)]):
+    K = np.array([[50.0 + index, 0, 19.5], [0, 51.0, 14.5], [0, 0, 1]])
+    depth = np.where(rng.uniform(size=(HEIGHT, WIDTH)) < 0.2, 0, rng.uniform(0.3, 2.0, (HEIGHT, WIDTH)))
+    instances = []
+    for obj_id in obj_ids:
+      mask = rng.uniform(size=(HEIGHT, WIDTH)) < 0.4
+      mask_visib = mask & (rng.uniform(size=(HEIGHT, WIDTH)) < 0.7)
+      pose = make_pose(random_rotation(rng), rng.uniform(-0.2, 0.2, 3) + [0, 0, 0.8])
+      instances.append(records.Instance(obj_id, pose, mask_visib, mask_visib.sum() / mask.sum(), mask))
+    result.append(records.Scene(key=f'000000_{index:06d}', K=K, depth=depth.astype(np.float32),
+                                rgb=rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8), instances=instances))
+  return result
+
+
+def _write_megapose_gso(root, scene_list):
+  megapose_gso.write_shard(str(root), 0, scene_list, rgb_extension='.png')
+  megapose_gso.write_key_to_shard(str(root), {s.key: 0 for s in scene_list})
+  meshes = {obj_id: objects.make_object(objects.object_seed(0, obj_id), texture_size=16) for obj_id in (1, 2)}
+  megapose_gso.write_models(str(root), meshes)
+  return meshes
+
+
+def test_rle_round_trip():
+  rng = np.random.default_rng(0)
+  for mask in [rng.uniform(size=(7, 5)) < 0.5, np.ones((3, 4), bool), np.zeros((3, 4), bool)]:
+    rle = records.rle_encode(mask)
+    assert rle['size'] == list(mask.shape)
+    np.testing.assert_array_equal(records.rle_decode(rle), mask)
+  # Column-major and starting with the background run, as COCO and BOP.
+  assert records.rle_encode(np.array([[1, 0], [1, 1]], bool))['counts'] == [0, 2, 1, 1]
+
+
+def test_megapose_gso_round_trip(tmp_path):
+  written = _fixture_scenes()
+  meshes = _write_megapose_gso(tmp_path, written)
+  dataset = megapose_gso.MegaPoseGSO(str(tmp_path))
+  assert dataset.shards == [0] and sorted(dataset.objects) == [1, 2]
+  read = list(dataset.iter_shard(0, amodal_masks=True))
+  assert [s.key for s in read] == [s.key for s in written]
+  for a, b in zip(written, read):
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_allclose(a.K, b.K)
+    np.testing.assert_allclose(a.depth, b.depth, atol=0.06e-3)  # 0.1 mm depth units
+    assert [i.obj_id for i in a.instances] == [i.obj_id for i in b.instances]
+    for x, y in zip(a.instances, b.instances):
+      np.testing.assert_allclose(x.T_m2c, y.T_m2c, atol=1e-12)
+      np.testing.assert_array_equal(x.mask_visib, y.mask_visib)
+      np.testing.assert_array_equal(x.mask, y.mask)
+      assert x.visib_fract == pytest.approx(y.visib_fract)
+  np.testing.assert_allclose(dataset.read(written[1].key).instances[0].T_m2c, written[1].instances[0].T_m2c)
+  loaded = dataset.load_mesh(2)  # normalised on disk (longest side 2), metres after MESH_SCALE
+  np.testing.assert_allclose(loaded.vertices, meshes[2].vertices, atol=1e-6)
+  assert np.ptp(loaded.vertices, axis=0).max() == pytest.approx(objects.OBJECT_SIZE, rel=1e-5)
+
+
+def _write_gso_1m(root, scene_list, gso_ids):
+  """The fixture in gso_1M's layout: one tar, depth in mm (depth_scale 1000), a segmentation of unique ids."""
+  rng = np.random.default_rng(1)
+  with open(os.path.join(root, 'infos.json'), 'w') as f:
+    json.dump({'depth_scale': 1000}, f)
+  samples = []
+  for scene in scene_list:
+    T_c2w = make_pose(random_rotation(rng), rng.uniform(-1, 1, 3))
+    segmentation = np.zeros((HEIGHT, WIDTH), np.uint16)
+    datas = []
+    for unique_id, instance in enumerate(scene.instances, start=1):
+      segmentation[instance.mask_visib] = unique_id
+      T_o2w = T_c2w @ instance.T_m2c
+      datas.append({'label': f'gso_{gso_ids[instance.obj_id]}', 'unique_id': unique_id,
+                    'visib_fract': instance.visib_fract, 'bbox_modal': [0, 0, 1, 1], 'bbox_amodal': [0, 0, 1, 1],
+                    'TWO': [matrix_to_quaternion(T_o2w[:3, :3]).tolist(), T_o2w[:3, 3].tolist()]})
+    camera = {'K': scene.K.tolist(), 'resolution': [HEIGHT, WIDTH],
+              'TWC': [matrix_to_quaternion(T_c2w[:3, :3]).tolist(), T_c2w[:3, 3].tolist()]}
+    samples.append((scene.key, {
+        'rgb.png': records.encode_image(scene.rgb, '.png'),
+        'depth.png': records.encode_image(np.round(scene.depth * 1000).astype(np.uint16), '.png'),
+        'segmentation.png': records.encode_image(segmentation, '.png'),
+        'infos.json': json.dumps({'scene_id': 0, 'view_id': scene.key}).encode(),
+        'object_datas.json': json.dumps(datas).encode(), 'camera_data.json': json.dumps(camera).encode()}))
+  records.write_tar_samples(os.path.join(root, '00000000.tar'), samples)
+
+
+def test_gso_1m_round_trip(tmp_path):
+  written = _fixture_scenes(seed=3)
+  for scene in written:  # a segmentation map holds one id per pixel: make the visible masks disjoint
+    taken = np.zeros((HEIGHT, WIDTH), bool)
+    for instance in scene.instances:
+      instance.mask_visib &= ~taken
+      taken |= instance.mask_visib
+  models = tmp_path / 'models_normalized'
+  mesh = objects.make_object(0, texture_size=16)
+  normalised = mesh_lib.Mesh(**{**mesh.__dict__, 'vertices': mesh.vertices * 10})  # longest side 2
+  for gso_id in ('alpha', 'beta'):
+    os.makedirs(models / gso_id / 'meshes')
+    mesh_lib.save_mesh(normalised, str(models / gso_id / 'meshes' / 'model.obj'))
+  _write_gso_1m(str(tmp_path), written, {1: 'alpha', 2: 'beta'})  # ids from the sorted folder names
+  dataset = gso_1m.Gso1M(str(tmp_path), str(models))
+  read = list(dataset.iter_shard(dataset.shards[0]))
+  assert [s.key for s in read] == [s.key for s in written]
+  for a, b in zip(written, read):
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    np.testing.assert_allclose(a.K, b.K)
+    np.testing.assert_allclose(a.depth, b.depth, atol=0.6e-3)  # mm depth units
+    assert [i.obj_id for i in a.instances] == [i.obj_id for i in b.instances]
+    for x, y in zip(a.instances, b.instances):
+      np.testing.assert_allclose(x.T_m2c, y.T_m2c, atol=1e-9)
+      np.testing.assert_array_equal(x.mask_visib, y.mask_visib)
+  np.testing.assert_allclose(dataset.load_mesh(2).vertices, mesh.vertices, atol=1e-6)
+
+
+def test_truncated_tar_names_the_file(tmp_path):
+  _write_megapose_gso(tmp_path, _fixture_scenes())
+  path = tmp_path / megapose_gso.WEB_DIR / megapose_gso.shard_name(0)
+  data = path.read_bytes()
+  path.write_bytes(data[:len(data) // 2])
+  with pytest.raises(records.FormatError, match=str(path)) as error:
+    list(megapose_gso.MegaPoseGSO(str(tmp_path)).iter_shard(0))
+  assert '\n' not in str(error.value)
+
+
+def test_json_without_a_required_key_names_the_file(tmp_path):
+  written = _fixture_scenes()
+  _write_megapose_gso(tmp_path, written)
+  path = tmp_path / megapose_gso.WEB_DIR / megapose_gso.shard_name(0)
+  members = dict(records.iter_tar_samples(str(path)))
+  first = written[0].key
+  camera = json.loads(members[first]['camera.json'])
+  del camera['cam_K']
+  members[first]['camera.json'] = json.dumps(camera).encode()
+  records.write_tar_samples(str(path), list(members.items()))
+  with pytest.raises(records.FormatError, match=rf"{path}:{first}.camera.json: missing required key 'cam_K'"):
+    list(megapose_gso.MegaPoseGSO(str(tmp_path)).iter_shard(0))
+  os.remove(tmp_path / 'gso_models.json')
+  with pytest.raises(records.FormatError, match=f'{tmp_path / "gso_models.json"}: no such file'):
+    megapose_gso.MegaPoseGSO(str(tmp_path))
+
+
+def test_missing_mesh_names_the_file(tmp_path):
+  _write_megapose_gso(tmp_path, _fixture_scenes())
+  dataset = megapose_gso.MegaPoseGSO(str(tmp_path))
+  os.remove(dataset.mesh_path(1))
+  with pytest.raises(FileNotFoundError, match=dataset.mesh_path(1)) as error:
+    dataset.load_mesh(1)
+  assert '\n' not in str(error.value)
+
+
+def test_tar_members_group_by_key(tmp_path):
+  path = tmp_path / 'a.tar'
+  with tarfile.open(path, 'w') as tar:
+    for name in ['k1.rgb.png', 'k1.gt.json', 'k2.rgb.png']:
+      info = tarfile.TarInfo(name)
+      info.size = 1
+      tar.addfile(info, io.BytesIO(b'x'))
+  assert [(k, sorted(s)) for k, s in records.iter_tar_samples(str(path))] == [
+      ('k1', ['gt.json', 'rgb.png']), ('k2', ['rgb.png'])]
