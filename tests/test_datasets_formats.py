@@ -41,16 +41,6 @@ def _write_megapose_gso(root, scene_list):
   return meshes
 
 
-def test_rle_round_trip():
-  rng = np.random.default_rng(0)
-  for mask in [rng.uniform(size=(7, 5)) < 0.5, np.ones((3, 4), bool), np.zeros((3, 4), bool)]:
-    rle = records.rle_encode(mask)
-    assert rle['size'] == list(mask.shape)
-    np.testing.assert_array_equal(records.rle_decode(rle), mask)
-  # Column-major and starting with the background run, as COCO and BOP.
-  assert records.rle_encode(np.array([[1, 0], [1, 1]], bool))['counts'] == [0, 2, 1, 1]
-
-
 def test_megapose_gso_round_trip(tmp_path):
   written = _fixture_scenes()
   meshes = _write_megapose_gso(tmp_path, written)

@@ -9,7 +9,7 @@
 camera.json: {"cam_K": 9 floats, "depth_scale": mm per depth-png unit}. gt.json: [{"obj_id", "cam_R_m2c" (9,
 row-major), "cam_t_m2c" (mm)}]. gt_info.json: [{"bbox_obj", "bbox_visib", "px_count_all", "px_count_valid",
 "px_count_visib", "visib_fract"}]. mask[_visib].json: {"<instance index>": RLE}, RLE = uncompressed column-major
-COCO run lengths {"counts", "size": [h, w]} (rle_encode). Meshes are normalised (centred, longest side 2)
+COCO run lengths {"counts", "size": [h, w]} (cnos.rle_encode). Meshes are normalised (centred, longest side 2)
 and are scaled by MESH_SCALE = 0.1 to metres on loading.
 
 The synthetic generator writes exactly this layout, so real and synthetic data share every line after
@@ -21,9 +21,10 @@ import os
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
+from mixri_jax.datasets import cnos
 from mixri_jax.datasets.records import (FormatError, Instance, Scene, decode_image, encode_image,
                                         iter_tar_samples, load_json, mask_box, parse_json, require,
-                                        rle_decode, rle_encode, write_tar_samples)
+                                        write_tar_samples)
 from mixri_jax.geometry.rotations import make_pose
 
 MESH_SCALE = 0.1  # metres per unit of a normalised mesh
@@ -57,8 +58,8 @@ def encode_scene(scene, rgb_extension='.jpg'):
     gt_info.append({'bbox_obj': list(mask_box(instance.mask)), 'bbox_visib': list(mask_box(instance.mask_visib)),
                     'px_count_all': px_all, 'px_count_valid': int((instance.mask & (scene.depth > 0)).sum()),
                     'px_count_visib': px_visib, 'visib_fract': px_visib / px_all if px_all else 0.0})
-    masks[str(index)] = rle_encode(instance.mask)
-    masks_visib[str(index)] = rle_encode(instance.mask_visib)
+    masks[str(index)] = cnos.rle_encode(instance.mask)
+    masks_visib[str(index)] = cnos.rle_encode(instance.mask_visib)
 
   def as_json(content):
     return json.dumps(content).encode()
@@ -77,7 +78,7 @@ def _decode_masks(data, count, source):
 
 def _decode_rle(rle, source):
   try:
-    return rle_decode(rle)
+    return cnos.rle_decode(rle)
   except (KeyError, TypeError, ValueError) as error:
     raise FormatError(f'{source}: bad RLE mask ({error})') from None
 

@@ -134,22 +134,3 @@ def write_tar_samples(path, samples):
         info.size = len(data)
         tar.addfile(info, io.BytesIO(data))
 
-
-def rle_encode(mask):
-  """[H, W] bool -> uncompressed COCO RLE {"counts": run lengths, column-major, starting with a run of False
-  (possibly 0), "size": [H, W]}, as BOP's mask JSON files and CNOS detections."""
-  flat = np.asarray(mask, bool).ravel(order='F')
-  changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-  runs = np.diff(np.concatenate([[0], changes, [flat.size]]))
-  counts = ([0] if flat.size and flat[0] else []) + runs.tolist()
-  return {'counts': counts, 'size': [int(mask.shape[0]), int(mask.shape[1])]}
-
-
-def rle_decode(rle):
-  """The inverse of rle_encode: {"counts", "size": [H, W]} -> [H, W] bool; ValueError if the runs do not fill it."""
-  height, width = (int(v) for v in rle['size'])
-  counts = np.asarray(rle['counts'], np.int64)
-  if counts.sum() != height * width or (counts < 0).any():
-    raise ValueError(f'run lengths sum to {counts.sum()}, not {height} x {width}')
-  values = np.arange(len(counts)) % 2 == 1
-  return np.repeat(values, counts).reshape((height, width), order='F')
