@@ -73,7 +73,6 @@ def test_symmetric_estimate_has_zero_mssd_and_mspd(info):
   rng = np.random.default_rng(0)
   points = rng.uniform(-0.05, 0.05, (500, 3))
   R, t = symmetry_transformations(info)
-  sym_points = errors.symmetric_points(points, R, t)
   T_gt = np.eye(4)
   T_gt[:3, :3] = Rotation.from_rotvec([0.4, -0.3, 1.1]).as_matrix()
   T_gt[:3, 3] = [0.03, -0.02, 0.7]
@@ -81,7 +80,7 @@ def test_symmetric_estimate_has_zero_mssd_and_mspd(info):
   S[:3, :3], S[:3, 3] = R[len(R) // 2], t[len(R) // 2]
   T_est = T_gt @ S
   K = np.array([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
-  assert errors.mssd(T_est, T_gt, points, sym_points) < 1e-12
-  assert errors.mspd(T_est, T_gt, K, points, sym_points) < 1e-9
+  assert errors.mssd(T_est, T_gt, points, R, t) < 1e-12
+  assert errors.mspd(T_est, T_gt, K, points, R, t) < 1e-9
   # Without the symmetries the same estimate is far off.
-  assert errors.mssd(T_est, T_gt, points, sym_points[:1]) > 0.01
+  assert errors.mssd(T_est, T_gt, points, R[:1], t[:1]) > 0.01

@@ -1,58 +1,60 @@
 """The BOP19 pose errors: MSSD, MSPD and VSD (Hodan et al., ECCV 2018 / BOP challenge 2019), as bop_toolkit's
 pose_error.py computes them.
 
-Symmetries enter through `sym_points` [K, V, 3] = S_k p for every symmetry S_k of geometry.symmetries
-(identity first), so that the ground-truth pose T_gt S_k is applied to them as T_gt (S_k p).
+Symmetries enter as (sym_R [K, 3, 3], sym_t [K, 3]) from geometry.symmetries (identity first): the ground
+truth is tried in every pose T_gt S_k, composed as bop_toolkit does (R_gt R_k, R_gt t_k + t_gt).
 Lengths are in whatever unit the inputs share (metres in the project); MSPD is in pixels.
 """
 import numpy as np
 
 VSD_TAUS = np.arange(0.05, 0.51, 0.05)  # misalignment tolerances, fractions of the diameter (eval_bop19_pose)
 VSD_DELTA = 0.015                       # visibility tolerance, metres (5 mm for ITODD)
-_CHUNK = 1 << 21                        # bounds the [K, V, 3] temporaries to ~50 MB for many symmetries
+_CHUNK = 1 << 20                        # symmetries x vertices per step: bounds the temporaries (~25 MB)
 
 
-def symmetric_points(points, sym_R, sym_t):
-  """S_k p for every symmetry: points [V, 3], sym_R [K, 3, 3], sym_t [K, 3] -> [K, V, 3] float64."""
-  return np.einsum('kij,vj->kvi', sym_R, points) + sym_t[:, None, :]
+def _transform(R, t, points):
+  """points [V, 3] under R [..., 3, 3], t [..., 3] -> [..., V, 3]."""
+  return points @ np.swapaxes(R, -1, -2) + t[..., None, :]
 
 
-def _transform(T, points):
-  return points @ T[:3, :3].T + T[:3, 3]
+def _symmetric_poses(T_gt, sym_R, sym_t):
+  R = T_gt[:3, :3]
+  return R @ sym_R, sym_t @ R.T + T_gt[:3, 3]
 
 
-def _max_min_over_symmetries(est, gt_of_chunk, num_syms, chunk):
-  """min over symmetries k of max over vertices of ||est - gt_k||; gt_of_chunk(a, b) gives gt_k for k in a..b."""
+def _project(K, points):
+  cam = points @ K.T
+  return cam[..., :2] / cam[..., 2:3]
+
+
+def _min_over_symmetries(est, gt_poses, points, map_points):
+  """min over symmetries k of max over vertices v of ||est_v - map(T_k p_v)||, in chunks of symmetries."""
+  R, t = gt_poses
+  chunk = max(1, _CHUNK // max(1, len(points)))
   best = np.inf
-  for start in range(0, num_syms, chunk):
-    gt = gt_of_chunk(start, min(start + chunk, num_syms))
+  for start in range(0, len(R), chunk):
+    gt = map_points(_transform(R[start:start + chunk], t[start:start + chunk], points))
     best = min(best, float(np.sqrt(((est - gt) ** 2).sum(-1)).max(-1).min()))
   return best
 
 
-def mssd(T_est, T_gt, points, sym_points):
+def mssd(T_est, T_gt, points, sym_R, sym_t):
   """Maximum Symmetry-aware Surface Distance: min_k max_v ||T_est p_v - T_gt S_k p_v||.
 
-  T_est, T_gt: [4, 4]; points: [V, 3] model vertices; sym_points: [K, V, 3]. Returns a float, input units.
+  T_est, T_gt: [4, 4]; points: [V, 3] model vertices; sym_R [K, 3, 3], sym_t [K, 3]. Returns a float, the
+  unit of the inputs.
   """
-  est = _transform(T_est, points)
-  chunk = max(1, _CHUNK // max(1, points.shape[0]))
-  return _max_min_over_symmetries(est, lambda a, b: _transform(T_gt, sym_points[a:b]), len(sym_points), chunk)
+  est = _transform(T_est[:3, :3], T_est[:3, 3], points)
+  return _min_over_symmetries(est, _symmetric_poses(T_gt, sym_R, sym_t), points, lambda x: x)
 
 
-def _project(T, points, K):
-  cam = _transform(T, points) @ K.T
-  return cam[..., :2] / cam[..., 2:3]
-
-
-def mspd(T_est, T_gt, K, points, sym_points):
+def mspd(T_est, T_gt, K, points, sym_R, sym_t):
   """Maximum Symmetry-aware Projection Distance: min_k max_v ||pi(T_est p_v) - pi(T_gt S_k p_v)||, pixels.
 
-  T_est, T_gt: [4, 4]; K: [3, 3]; points: [V, 3]; sym_points: [K, V, 3]. Returns a float.
+  T_est, T_gt: [4, 4]; K: [3, 3]; points: [V, 3]; sym_R [K, 3, 3], sym_t [K, 3]. Returns a float.
   """
-  est = _project(T_est, points, K)
-  chunk = max(1, _CHUNK // max(1, points.shape[0]))
-  return _max_min_over_symmetries(est, lambda a, b: _project(T_gt, sym_points[a:b], K), len(sym_points), chunk)
+  est = _project(K, _transform(T_est[:3, :3], T_est[:3, 3], points))
+  return _min_over_symmetries(est, _symmetric_poses(T_gt, sym_R, sym_t), points, lambda x: _project(K, x))
 
 
 def spheres_overlap(t_est, t_gt, diameter):

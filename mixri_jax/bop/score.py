@@ -41,7 +41,8 @@ class TargetErrors(NamedTuple):
 class _Object(NamedTuple):
   diameter: float
   points: np.ndarray        # [V, 3] metres, models_eval vertices
-  sym_points: np.ndarray    # [K, V, 3]
+  sym_R: np.ndarray         # [K, 3, 3] symmetries, identity first
+  sym_t: np.ndarray         # [K, 3] metres
   mesh: Mesh | None         # for rendering VSD depth
 
 
@@ -52,7 +53,7 @@ def _load_object(dataset_dir, obj_id, info, with_mesh):
   if with_mesh:
     mesh = Mesh(vertices=points.astype(np.float32), faces=faces.astype(np.int32), name=f'obj_{obj_id:06d}',
                 vertex_colors=np.tile(np.array(FLAT_COLOR, np.uint8), (len(points), 1)))
-  return _Object(float(info['diameter']), points, errors.symmetric_points(points, sym_R, sym_t), mesh)
+  return _Object(float(info['diameter']), points, sym_R, sym_t, mesh)
 
 
 def _has_depth(dataset_dir, split, scene_ids):
@@ -118,8 +119,8 @@ def compute_errors(dataset_dir, split, targets, estimates, with_vsd, vsd_delta=e
       for col, g in enumerate(gt_ids):
         T_gt = gts[g].T_m2c
         if errors.spheres_overlap(T_est[:3, 3], T_gt[:3, 3], obj.diameter):
-          mssd[row, col] = errors.mssd(T_est, T_gt, obj.points, obj.sym_points) / obj.diameter
-        mspd[row, col] = mspd_factor * errors.mspd(T_est, T_gt, camera.K, obj.points, obj.sym_points)
+          mssd[row, col] = errors.mssd(T_est, T_gt, obj.points, obj.sym_R, obj.sym_t) / obj.diameter
+        mspd[row, col] = mspd_factor * errors.mspd(T_est, T_gt, camera.K, obj.points, obj.sym_R, obj.sym_t)
         if with_vsd and errors.sphere_projections_overlap(T_est[:3, 3], T_gt[:3, 3], obj.diameter / 2):
           if depth_est is None:
             depth_est = _render_depth(obj.mesh, T_est, camera.K, height, width)

@@ -15,13 +15,15 @@ png * depth_scale / 1000. A missing or malformed file raises one line that names
 Boxes ([x, y, w, h], `bbox_obj` and `bbox_visib` of scene_gt_info) hold the pixels x .. x + w - 1, y .. y + h - 1
 (the convention of geometry.camera.crop_map).
 
-Writing a BOP test set (data/make_synthetic.py --kind bop does this):
-  write_model(DIR/models/obj_000001.ply, vertices_m, faces, colours) for each object, also into models_eval/;
-  write_models_info(DIR/models/models_info.json, {obj_id: model_info(vertices_m, symmetries_discrete=...)});
+Writing a BOP test set (data/make_synthetic.py --kind bop writes through these):
+  for each object: write_model(model_path(DIR, obj_id), mesh) (a mixri_jax.mesh.Mesh in metres), and the
+    same with eval_models=True (the scorer reads models_eval/);
+  write_models_info(models_info_path(DIR[, True]), {obj_id: model_info(vertices_m, symmetries_...)});
   write_camera(DIR/camera.json, K, width, height, depth_scale);
-  per scene: write_scene_gt, write_scene_camera, write_scene_gt_info (entries from gt_info(...)),
-  write_rgb, write_depth, write_mask per image and instance;
-  write_targets(DIR/test_targets_bop19.json, targets_from_gt_info(...)).
+  per scene (scene_dir(DIR, 'test', scene_id)): write_scene_gt, write_scene_camera, write_scene_gt_info with
+    gt_info(mask_all, mask_visib, depth > 0) per instance; per image write_rgb(rgb_path(scene, im, '.png')),
+    write_depth(depth_path(scene, im), depth_m, depth_scale), write_mask(mask_visib_path(scene, im, gt_id));
+  write_targets(DIR/test_targets_bop19.json, targets_from_gt_info(...) of every scene).
 """
 import json
 import os
@@ -33,6 +35,7 @@ import scipy.spatial
 import trimesh
 
 from mixri_jax.geometry.rotations import make_pose
+from mixri_jax.mesh import Mesh
 
 MM = 1e-3  # metres per millimetre
 _LENGTH_KEYS = ('diameter', 'min_x', 'min_y', 'min_z', 'size_x', 'size_y', 'size_z')
@@ -73,10 +76,16 @@ def scene_dir(dataset_dir, split: str, scene_id: int) -> str:
   return os.path.join(dataset_dir, split, f'{scene_id:06d}')
 
 
-def rgb_path(scene_path, im_id: int) -> str:
-  """The png of image im_id if it exists, else its jpg (BOP datasets use either)."""
-  png = os.path.join(scene_path, 'rgb', f'{im_id:06d}.png')
-  return png if os.path.exists(png) else png[:-4] + '.jpg'
+def rgb_path(scene_path, im_id: int, extension: str | None = None) -> str:
+  """rgb/{im_id:06d}.png or .jpg, whichever exists (BOP datasets use either); `extension` ('.png', '.jpg')
+  names the file to write instead. Raises FileNotFoundError naming both when neither exists."""
+  stem = os.path.join(scene_path, 'rgb', f'{im_id:06d}')
+  if extension is not None:
+    return stem + extension
+  for candidate in (stem + '.png', stem + '.jpg'):
+    if os.path.exists(candidate):
+      return candidate
+  raise FileNotFoundError(f'{stem}.png (or .jpg): no such image')
 
 
 def depth_path(scene_path, im_id: int) -> str:
@@ -139,9 +148,10 @@ def read_models_info(path) -> dict:
 
 
 def read_model(path):
-  """A BOP model ply -> (vertices [V, 3] float64 metres, faces [F, 3] int64).
+  """A BOP model ply -> (vertices [V, 3] float64 metres, faces [F, 3] int64), the geometry the errors use.
 
   Every vertex of the file is kept in file order (no merging): the BOP errors are maxima over exactly these.
+  For rendering, mixri_jax.mesh.load_mesh(path, scale=MM) gives the `Mesh` with its colours or texture.
   """
   if not os.path.exists(path):
     raise FileNotFoundError(f'{path}: no such model file')
@@ -246,12 +256,45 @@ def write_json(path, content):
     f.write(text)
 
 
-def write_model(path, vertices, faces, colours=None):
-  """Writes a mesh as a binary ply in mm: vertices [V, 3] metres, faces [F, 3], colours [V, 3|4] uint8 or None."""
-  mesh = trimesh.Trimesh(np.asarray(vertices, np.float64) / MM, np.asarray(faces), process=False,
-                         vertex_colors=colours)
+def write_model(path, mesh: Mesh):
+  """Writes a `Mesh` (metres) as a BOP model: binary little-endian ply in mm, as bop_toolkit's load_ply reads it.
+
+  Colours: vertex colours as red/green/blue; a UV texture as texture_u/texture_v per vertex with
+  `comment TextureFile STEM.png` and the png beside the ply; face colours are turned into vertex colours on
+  unshared vertices (the ply format of BOP has no face colours).
+  """
+  vertices, faces, colours, uv = mesh.vertices, mesh.faces, mesh.vertex_colors, mesh.uv
+  if mesh.face_colors is not None:
+    vertices, faces = vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
+    colours = np.repeat(mesh.face_colors, 3, axis=0)
+  fields = [('x', '<f4'), ('y', '<f4'), ('z', '<f4')]
+  header = ['ply', 'format binary_little_endian 1.0']
+  if uv is not None:
+    texture_name = os.path.splitext(os.path.basename(path))[0] + '.png'
+    header.append(f'comment TextureFile {texture_name}')
+    fields += [('texture_u', '<f4'), ('texture_v', '<f4')]
+  elif colours is not None:
+    fields += [('red', 'u1'), ('green', 'u1'), ('blue', 'u1')]
+  header.append(f'element vertex {len(vertices)}')
+  header += [f'property {"float" if dtype == "<f4" else "uchar"} {name}' for name, dtype in fields]
+  header += [f'element face {len(faces)}', 'property list uchar int vertex_indices', 'end_header']
+  vertex_data = np.zeros(len(vertices), dtype=fields)
+  for axis, name in enumerate('xyz'):
+    vertex_data[name] = np.asarray(vertices, np.float64)[:, axis] / MM
+  if uv is not None:
+    vertex_data['texture_u'], vertex_data['texture_v'] = uv[:, 0], uv[:, 1]
+  elif colours is not None:
+    for channel, name in enumerate(('red', 'green', 'blue')):
+      vertex_data[name] = colours[:, channel]
+  face_data = np.zeros(len(faces), dtype=[('count', 'u1'), ('indices', '<i4', (3,))])
+  face_data['count'], face_data['indices'] = 3, faces
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  mesh.export(path, file_type='ply')
+  with open(path, 'wb') as f:
+    f.write(('\n'.join(header) + '\n').encode('ascii'))
+    f.write(vertex_data.tobytes())
+    f.write(face_data.tobytes())
+  if uv is not None:
+    write_rgb(os.path.join(os.path.dirname(path), texture_name), mesh.texture)
 
 
 def model_info(vertices, symmetries_discrete=(), symmetries_continuous=()) -> dict:
