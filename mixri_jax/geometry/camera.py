@@ -12,10 +12,15 @@ import cv2
 import numpy as np
 
 
+def pixel_centre(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+  """Continuous coordinates of the centres of pixels (rows [...], cols [...]): [..., 2] float64, (x, y)."""
+  return np.stack([np.asarray(cols, dtype=np.float64), np.asarray(rows, dtype=np.float64)], axis=-1)
+
+
 def pixel_centres(height: int, width: int) -> np.ndarray:
   """Continuous coordinates of every pixel centre: [H, W, 2] float64, (x, y) = (column, row)."""
-  rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
-  return np.stack([cols, rows], axis=-1)
+  rows, cols = np.mgrid[0:height, 0:width]
+  return pixel_centre(rows, cols)
 
 
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -52,19 +52,23 @@ def icosphere(subdivisions: int = 2):
   return vertices, faces
 
 
-def farthest_point_sampling(distances: np.ndarray, num: int, rng: np.random.Generator) -> np.ndarray:
+def farthest_point_sampling(distances: np.ndarray, num: int, rng: np.random.Generator,
+                            tie_tolerance: float = 1e-6) -> np.ndarray:
   """Greedy farthest point sampling on a precomputed distance matrix, from a random first item.
 
   distances: [V, V] symmetric (e.g. out-of-plane distances between views); num <= V; rng: the seeded generator
-  that picks the start. Each next item maximises its distance to the nearest item already chosen.
+  that picks the start. Each next item maximises its distance to the nearest item already chosen; the
+  icosphere's symmetry makes many exact ties, which go to the lowest index among those within tie_tolerance of
+  the maximum, so that float32 and float64 poses of the same views pick the same views.
   Returns indices [num] int64, all distinct.
   """
   count = distances.shape[0]
   if not 0 < num <= count:
     raise ValueError(f'farthest_point_sampling: cannot pick {num} of {count} items')
   chosen = [int(rng.integers(count))]
-  nearest = distances[chosen[0]].copy()
+  nearest = distances[chosen[0]].astype(np.float64)
   for _ in range(num - 1):
-    chosen.append(int(np.argmax(nearest)))
+    nearest[chosen[-1]] = -np.inf  # never again, even among duplicates at distance 0
+    chosen.append(int(np.argmax(nearest >= nearest.max() - tie_tolerance)))
     nearest = np.minimum(nearest, distances[chosen[-1]])
   return np.array(chosen, dtype=np.int64)
