@@ -9,6 +9,7 @@ import trimesh
 from mixri_jax.bop import csv_io, errors, score
 from mixri_jax.datasets import bop
 from mixri_jax.mesh import Mesh
+from mixri_jax.pose import solve_pose
 from mixri_jax.render import render_scene
 
 K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
@@ -94,3 +95,20 @@ def test_shifted_estimate_has_the_predicted_scores(dataset, tmp_path):
 def test_far_estimate_fails_every_error(dataset, tmp_path):
   scores = _score(dataset, tmp_path, (0.3, 0, 0))  # bounding spheres and their projections apart
   assert scores['AR_VSD'] == 0.0 and scores['AR_MSSD'] == 0.0 and scores['AR_MSPD'] == 0.0
+
+
+@pytest.mark.parametrize('noise_px, min_ar', [(0.0, 1.0), (2.0, 0.9)])
+def test_oracle_matches_through_pnp_score_high(dataset, tmp_path, noise_px, min_ar):
+  rng = np.random.default_rng(0)
+  points = rng.uniform(-0.5, 0.5, (240, 3)) * SIZE
+  rows = []
+  for im_id, position in enumerate(POSITIONS):
+    cam = points + np.asarray(position)
+    uv = cam[:, :2] / cam[:, 2:] * K[0, 0] + K[:2, 2] + rng.normal(0, noise_px, (240, 2))
+    result = solve_pose(points, uv, np.zeros(240), K)
+    if noise_px == 0:  # oracle correspondences: MSSD below 1 mm
+      assert errors.mssd(result.T_m2c, _pose(position), points, np.eye(3)[None], np.zeros((1, 3))) < 1e-3
+    rows.append((1, im_id, 1, result.inlier_ratio, result.T_m2c, 0.1))
+  path = str(tmp_path / csv_io.results_filename('oracle', 'box', 'test'))
+  csv_io.write_results(path, csv_io.make_estimates(rows))
+  assert score.score_results(dataset, path, progress=False)['AR'] >= min_ar

@@ -34,7 +34,8 @@ def test_rle_decode_refuses_bad_input():
 def test_detection_file_round_trip(tmp_path):
   mask = np.zeros((48, 64), bool)
   mask[10:20, 30:45] = True
-  detections = [cnos.Detection(2, 3, 5, np.array(cnos.bbox_of_mask(mask), float), 0.9, 0.12, mask),
+  detections = [cnos.Detection(2, 3, 5, np.array(cnos.bbox_of_mask(mask), float), 0.9, 0.12,
+                               cnos.rle_encode(mask)),
                 cnos.Detection(2, 3, 8, np.array([1.5, 2.0, 10.0, 4.0]), 0.4, 0.12, None)]
   assert cnos.bbox_of_mask(mask) == [30, 10, 15, 10]
   path = str(tmp_path / 'dets.json')
@@ -42,8 +43,8 @@ def test_detection_file_round_trip(tmp_path):
   again = cnos.read_detections(path)
   assert [(d.scene_id, d.im_id, d.obj_id, d.score, d.time) for d in again] == [
       (2, 3, 5, 0.9, 0.12), (2, 3, 8, 0.4, 0.12)]
-  np.testing.assert_array_equal(again[0].mask, mask)
+  np.testing.assert_array_equal(cnos.rle_decode(again[0].segmentation), mask)
   np.testing.assert_array_equal(again[1].bbox, [1.5, 2.0, 10.0, 4.0])
-  assert again[1].mask is None and cnos.read_detections(path, with_masks=False)[0].mask is None
+  assert again[1].segmentation is None
   with pytest.raises(FileNotFoundError, match='missing.json'):
     cnos.read_detections(str(tmp_path / 'missing.json'))

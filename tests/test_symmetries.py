@@ -1,4 +1,4 @@
-"""BOP symmetry transformations (float64), against their definition in bop_toolkit's misc.get_symmetry_transformations."""
+"""BOP symmetry transformations (float64) against the definition of bop_toolkit's misc.get_symmetry_transformations."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation

@@ -23,6 +23,7 @@ from mixri_jax.bop.csv_io import check_times, parse_results_filename, read_resul
 from mixri_jax.datasets import bop
 from mixri_jax.geometry.symmetries import symmetry_transformations
 from mixri_jax.mesh import FLAT_COLOR, Mesh
+from mixri_jax.render import render_scene
 
 MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # fractions of the diameter
 MSPD_THRESHOLDS = np.arange(5, 51, 5)          # pixels at an image width of 640
@@ -60,9 +61,8 @@ def _has_depth(dataset_dir, split, scene_ids):
   return all(os.path.isdir(os.path.join(bop.scene_dir(dataset_dir, split, s), 'depth')) for s in scene_ids)
 
 
-def _render_depth(mesh, T_m2c, K, height, width):
-  from mixri_jax.render import render_scene  # only VSD renders; MSSD/MSPD scoring does not need embree
-  return render_scene([mesh], T_m2c[None], K, height, width).depth
+def _render_depth(mesh, T_m2c, K, shape):
+  return render_scene([mesh], T_m2c[None], K, shape[0], shape[1]).depth
 
 
 def compute_errors(dataset_dir, split, targets, estimates, with_vsd, vsd_delta=errors.VSD_DELTA,
@@ -73,7 +73,7 @@ def compute_errors(dataset_dir, split, targets, estimates, with_vsd, vsd_delta=e
   with_vsd: also VSD (reads depth, renders models_eval with mixri_jax.render).
   """
   infos = bop.read_models_info(bop.models_info_path(dataset_dir, eval_models=True))
-  _, width, height, _ = bop.read_camera(os.path.join(dataset_dir, 'camera.json'))
+  _, width, _, _ = bop.read_camera(os.path.join(dataset_dir, 'camera.json'))
   mspd_factor = 640.0 / width
   objects = {}
   by_image_object = {}
@@ -123,9 +123,9 @@ def compute_errors(dataset_dir, split, targets, estimates, with_vsd, vsd_delta=e
         mspd[row, col] = mspd_factor * errors.mspd(T_est, T_gt, camera.K, obj.points, obj.sym_R, obj.sym_t)
         if with_vsd and errors.sphere_projections_overlap(T_est[:3, 3], T_gt[:3, 3], obj.diameter / 2):
           if depth_est is None:
-            depth_est = _render_depth(obj.mesh, T_est, camera.K, height, width)
+            depth_est = _render_depth(obj.mesh, T_est, camera.K, depth_test.shape)
           if (target.im_id, g) not in gt_renders:
-            gt_renders[target.im_id, g] = _render_depth(obj.mesh, T_gt, camera.K, height, width)
+            gt_renders[target.im_id, g] = _render_depth(obj.mesh, T_gt, camera.K, depth_test.shape)
           vsd[row, col] = errors.vsd(depth_test, depth_est, gt_renders[target.im_id, g], camera.K,
                                      obj.diameter, delta=vsd_delta)
     results.append(TargetErrors(valid, mssd, mspd, vsd))

@@ -124,27 +124,25 @@ def _int_keys(content: dict, path) -> dict:
     raise ValueError(f'{path}: expected an object keyed by integer ids') from None
 
 
-def read_models_info(path) -> dict:
-  """models_info.json -> {obj_id: info} in metres.
+def _scale_info(info: dict, factor: float) -> dict:
+  """A models_info entry with every length multiplied by `factor`: diameter, min_*, size_*, the translation
+  of each symmetries_discrete 4x4 (16 row-major values) and the offset of each symmetries_continuous."""
+  info = dict(info)
+  for key in _LENGTH_KEYS:
+    if key in info:
+      info[key] = info[key] * factor
+  if 'symmetries_discrete' in info:
+    info['symmetries_discrete'] = [[v * factor if i in (3, 7, 11) else v for i, v in enumerate(sym)]
+                                   for sym in info['symmetries_discrete']]
+  if 'symmetries_continuous' in info:
+    info['symmetries_continuous'] = [{'axis': list(sym['axis']), 'offset': [v * factor for v in sym['offset']]}
+                                     for sym in info['symmetries_continuous']]
+  return info
 
-  Lengths (diameter, min_*, size_*), the translation of each `symmetries_discrete` 4x4 (16 row-major values)
-  and the `offset` of each `symmetries_continuous` are converted from mm; other keys pass through.
-  """
-  infos = {}
-  for obj_id, info in _int_keys(load_json(path), path).items():
-    info = dict(info)
-    for key in _LENGTH_KEYS:
-      if key in info:
-        info[key] = info[key] * MM
-    if 'symmetries_discrete' in info:
-      info['symmetries_discrete'] = [
-          [v * MM if i in (3, 7, 11) else v for i, v in enumerate(sym)] for sym in info['symmetries_discrete']]
-    if 'symmetries_continuous' in info:
-      info['symmetries_continuous'] = [
-          {'axis': list(sym['axis']), 'offset': [v * MM for v in sym['offset']]}
-          for sym in info['symmetries_continuous']]
-    infos[obj_id] = info
-  return infos
+
+def read_models_info(path) -> dict:
+  """models_info.json -> {obj_id: info} with its lengths in metres (see _scale_info); other keys pass through."""
+  return {obj_id: _scale_info(info, MM) for obj_id, info in _int_keys(load_json(path), path).items()}
 
 
 def read_model(path):
@@ -319,20 +317,7 @@ def model_info(vertices, symmetries_discrete=(), symmetries_continuous=()) -> di
 
 def write_models_info(path, infos: dict):
   """{obj_id: model_info(...)} in metres -> models_info.json in mm (the inverse of read_models_info)."""
-  out = {}
-  for obj_id, info in infos.items():
-    info = dict(info)
-    for key in _LENGTH_KEYS:
-      if key in info:
-        info[key] = info[key] / MM
-    if 'symmetries_discrete' in info:
-      info['symmetries_discrete'] = [
-          [v / MM if i in (3, 7, 11) else v for i, v in enumerate(sym)] for sym in info['symmetries_discrete']]
-    if 'symmetries_continuous' in info:
-      info['symmetries_continuous'] = [
-          {'axis': sym['axis'], 'offset': [v / MM for v in sym['offset']]} for sym in info['symmetries_continuous']]
-    out[int(obj_id)] = info
-  write_json(path, out)
+  write_json(path, {int(obj_id): _scale_info(info, 1 / MM) for obj_id, info in infos.items()})
 
 
 def write_camera(path, K, width: int, height: int, depth_scale: float = 1.0):

@@ -15,14 +15,15 @@ import numpy as np
 
 
 class Detection(NamedTuple):
-  """One detection: bbox [4] float64 pixels (x, y, w, h); mask [H, W] bool or None when the file has none."""
+  """One detection: bbox [4] float64 pixels (x, y, w, h); segmentation: its RLE dict, or None when the file
+  has none (decode it with rle_decode when the image is processed: masks of a whole file do not fit memory)."""
   scene_id: int
   im_id: int
   obj_id: int
   bbox: np.ndarray
   score: float
   time: float
-  mask: np.ndarray | None
+  segmentation: dict | None
 
 
 def rle_encode(mask: np.ndarray) -> dict:
@@ -61,8 +62,8 @@ def bbox_of_mask(mask: np.ndarray) -> list:
   return [int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1), int(rows.max() - rows.min() + 1)]
 
 
-def read_detections(path, with_masks: bool = True) -> list:
-  """A CNOS detections JSON -> [Detection] in the file's order (masks decoded unless with_masks is False)."""
+def read_detections(path) -> list:
+  """A CNOS detections JSON -> [Detection] in the file's order; an empty segmentation ({}) reads as None."""
   if not os.path.exists(path):
     raise FileNotFoundError(f'{path}: no such detections file')
   with open(path) as f:
@@ -74,23 +75,25 @@ def read_detections(path, with_masks: bool = True) -> list:
   for index, d in enumerate(entries):
     try:
       segmentation = d.get('segmentation') or None
-      mask = rle_decode(segmentation) if with_masks and segmentation else None
+      if segmentation is not None and not {'counts', 'size'} <= set(segmentation):
+        raise ValueError('segmentation needs "counts" and "size"')
       detections.append(Detection(int(d['scene_id']), int(d['image_id']), int(d['category_id']),
                                   np.asarray(d['bbox'], np.float64).reshape(4), float(d['score']),
-                                  float(d.get('time', -1.0)), mask))
+                                  float(d.get('time', -1.0)), segmentation))
     except (KeyError, ValueError, TypeError) as e:
       raise ValueError(f'{path}: detection {index}: {e}') from None
   return detections
 
 
 def write_detections(path, detections):
-  """[Detection] -> CNOS JSON (one detection per line); the mask, when present, is RLE-encoded."""
+  """[Detection] -> CNOS JSON, one detection per line (segmentation = rle_encode(mask), or None to omit it)."""
   lines = []
   for d in detections:
     entry = {'scene_id': int(d.scene_id), 'image_id': int(d.im_id), 'category_id': int(d.obj_id),
              'bbox': [float(v) for v in d.bbox], 'score': float(d.score), 'time': float(d.time)}
-    if d.mask is not None:
-      entry['segmentation'] = rle_encode(d.mask)
+    if d.segmentation is not None:
+      entry['segmentation'] = {'counts': [int(c) for c in d.segmentation['counts']],
+                               'size': [int(v) for v in d.segmentation['size']]}
     lines.append(json.dumps(entry))
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(path, 'w') as f:
