@@ -55,6 +55,12 @@ def get_config(arg=None):
   c.data.synthetic_images = 2000
   c.data.synthetic_val_objects = 10
   c.data.synthetic_val_images = 50
+  c.data.synthetic_dir = ''               # where it is generated; '' = data/synthetic/ in the repository
+  c.data.synthetic_height = 480           # scene images (MegaPose renders 640 x 480)
+  c.data.synthetic_width = 640
+  c.data.synthetic_objects_per_image = (3, 6)
+  c.data.synthetic_texture_size = 256     # pixels of each of the six texture tiles of an object
+  c.data.synthetic_images_per_shard = 100
 
   # --- Loss (paper 3.5, SPEC 6) ---
   c.loss = ml_collections.ConfigDict()

@@ -1,0 +1,135 @@
+"""Scenes + meshes -> prepared training samples (SPEC 3, 4, 9): the library behind data/prepare.py.
+
+Per object: one reference bank of 162 views at config.image_size (refs.render_bank). Per visible instance
+(visib_fract > config.data.min_visib_fract): the query crop around its jittered visible box with the background
+masked (the same crop code as evaluation), K' = M K, T_m2c, S bank views chosen by FPS from a random start, and
+the correspondences p, u, O (references) and u0, O0 (query, from the scene depth, occluders included).
+
+Source shard j becomes prepared shard j; process I of K takes the shards j with j % K == I, so hosts split the
+work without talking to each other. Every sample is a pure function of (config.seed, split, shard, scene,
+instance), so a resumed or re-split preparation writes the same bytes.
+"""
+import collections
+import os
+
+import numpy as np
+import tqdm
+
+from mixri_jax import correspond, refs
+from mixri_jax.datasets import gso_1m, megapose_gso, shards
+from mixri_jax.evaluate.crops import crop_query
+from mixri_jax.geometry import camera
+
+SPLIT_CODES = {'train': 0, 'val': 1}
+
+
+def open_source(root, models_dir=None):
+  """The reader of a training dataset: MegaPose-GSO (key_to_shard.json at ROOT or ROOT/train_pbr_web) or
+  gso_1M (ROOT/infos.json; its meshes under `models_dir`)."""
+  if any(os.path.exists(os.path.join(root, *sub, 'key_to_shard.json')) for sub in ((), (megapose_gso.WEB_DIR,))):
+    return megapose_gso.MegaPoseGSO(root, models_dir)
+  if os.path.exists(os.path.join(root, 'infos.json')):
+    if models_dir is None:
+      raise ValueError(f'{root}: a gso_1M dataset needs --models_dir (models_normalized/)')
+    return gso_1m.Gso1M(root, models_dir)
+  raise FileNotFoundError(f'{root}: neither a MegaPose-GSO (key_to_shard.json) nor a gso_1M (infos.json) dataset')
+
+
+def jitter_box(box_xywh, jitter, rng):
+  """A box moved by up to `jitter` of its longest side and rescaled by a factor in [1 - jitter, 1 + jitter],
+  both uniform (SPEC 4). box_xywh: BOP box in pixels; returns (x, y, w, h) floats."""
+  x, y, w, h = (float(v) for v in box_xywh)
+  side = max(w, h)
+  scale = 1 + rng.uniform(-jitter, jitter)
+  centre_x, centre_y = x + w / 2 + rng.uniform(-jitter, jitter) * side, y + h / 2 + rng.uniform(-jitter, jitter) * side
+  return (centre_x - w * scale / 2, centre_y - h * scale / 2, w * scale, h * scale)
+
+
+class Banks:
+  """Reference banks of a prepared dataset, rendered on first use from the source's meshes and cached.
+
+  get(obj_id) -> refs.RefBank; the bank's .npz and its uncompressed rgb copy for the loader are written
+  atomically, so processes that need the same bank at once at worst render it twice.
+  """
+
+  def __init__(self, out, source, image_size, capacity=8):
+    self.out, self.source, self.image_size, self.capacity = out, source, image_size, capacity
+    self._cache = collections.OrderedDict()
+
+  def ensure(self, obj_id):
+    """Renders and stores the bank of `obj_id` unless both of its files exist; returns it if rendered."""
+    if os.path.exists(shards.bank_path(self.out, obj_id)) and os.path.exists(shards.bank_rgb_path(self.out, obj_id)):
+      return None
+    bank = refs.render_bank(self.source.load_mesh(obj_id), size=self.image_size)
+    bank.save(shards.bank_path(self.out, obj_id))
+    shards.save_array(shards.bank_rgb_path(self.out, obj_id), bank.rgb)
+    return bank
+
+  def get(self, obj_id):
+    if obj_id in self._cache:
+      self._cache.move_to_end(obj_id)
+      return self._cache[obj_id]
+    bank = self.ensure(obj_id) or refs.RefBank.load(shards.bank_path(self.out, obj_id))
+    if bank.rgb.shape[1] != self.image_size:
+      raise ValueError(f'{shards.bank_path(self.out, obj_id)}: bank of {bank.rgb.shape[1]} px, config wants '
+                       f'{self.image_size}')
+    self._cache[obj_id] = bank
+    if len(self._cache) > self.capacity:
+      self._cache.popitem(last=False)
+    return bank
+
+
+def make_sample(scene, instance_index, bank, config, rng):
+  """One training sample (a record of shards.sample_dtype) for instance `instance_index` of `scene`."""
+  size, data = config.image_size, config.data
+  instance = scene.instances[instance_index]
+  box = jitter_box(instance.bbox_visib, data.box_jitter, rng)
+  crop = crop_query(scene.rgb, scene.K, box, instance.mask_visib, size, data.crop_scale, data.mask_background)
+  depth = camera.warp_crop(scene.depth, crop.M, size, nearest=True)
+  ref_ids = refs.select_views(bank.T_m2c, config.num_refs, rng)
+  view = bank.take(ref_ids)
+  points, ref_uv, ref_occ = correspond.reference_correspondences(
+      view.depth, view.mask, view.K, view.T_m2c, config.num_points, rng, data.occlusion_tau, data.erode_iterations)
+  query_uv, query_occ = correspond.query_correspondences(points, crop.K_crop, instance.T_m2c, depth, size, size,
+                                                         data.occlusion_tau)
+  record = np.zeros((), shards.sample_dtype(size, config.num_refs, config.num_points))
+  for name, value in [('query', crop.rgb), ('K_crop', crop.K_crop), ('T_m2c', instance.T_m2c),
+                      ('obj_id', instance.obj_id), ('ref_ids', ref_ids), ('points', points), ('ref_uv', ref_uv),
+                      ('ref_occ', ref_occ), ('query_uv', query_uv), ('query_occ', query_occ),
+                      ('key', scene.key.encode()[:shards.KEY_LENGTH]), ('instance', instance_index)]:
+    record[name] = value
+  return record
+
+
+def prepare_shard(source, banks, shard, config, split):
+  """The samples of one source shard: [n] array of shards.sample_dtype, in scene and instance order."""
+  samples = []
+  for position, scene in enumerate(source.iter_shard(shard)):
+    for index, instance in enumerate(scene.instances):
+      if instance.visib_fract <= config.data.min_visib_fract or not instance.mask_visib.any():
+        continue
+      rng = np.random.default_rng([config.seed, SPLIT_CODES[split], shard + 1, position, index])
+      samples.append(make_sample(scene, index, banks.get(instance.obj_id), config, rng))
+  return np.array(samples, shards.sample_dtype(config.image_size, config.num_refs, config.num_points))
+
+
+def prepare_split(source_root, out, config, split='train', shard_index=0, num_shards=1, models_dir=None,
+                  progress=True):
+  """Prepares this process's part (source shards j with j % num_shards == shard_index) of a split into
+  OUT/{split}/, rendering the banks it needs into OUT/banks/. Finished shards are skipped. Returns whether the
+  whole split is complete (index.json written)."""
+  source = open_source(source_root, models_dir)
+  split_dir = os.path.join(out, split)
+  shards.save_json(os.path.join(split_dir, 'meta.json'), {
+      'source': os.path.abspath(source_root), 'num_shards': len(source.shards), 'image_size': config.image_size,
+      'num_refs': config.num_refs, 'num_points': config.num_points, 'seed': config.seed})
+  banks = Banks(out, source, config.image_size)
+  own_objects = sorted(source.objects)[shard_index::num_shards]
+  for obj_id in tqdm.tqdm(own_objects, desc=f'banks {split}', disable=not progress):
+    banks.ensure(obj_id)
+  mine = [(j, s) for j, s in enumerate(source.shards) if j % num_shards == shard_index]
+  for j, shard in tqdm.tqdm(mine, desc=f'prepare {split}', disable=not progress):
+    path = os.path.join(split_dir, shards.shard_name(j))
+    if not os.path.exists(path):
+      shards.save_array(path, prepare_shard(source, banks, shard, config, split))
+  return shards.write_index(split_dir, len(source.shards))

@@ -1,0 +1,109 @@
+"""Prepared training data on disk: fixed-shape sample shards, their index, and one reference bank per object.
+
+  DIR/banks/obj_{obj_id:06d}.npz        refs.RefBank (rgb, depth, mask, K, T_m2c of 162 views), compressed
+  DIR/banks/obj_{obj_id:06d}.rgb.npy    the same rgb [V, R, R, 3] uint8 uncompressed, memory-mapped by the loader
+  DIR/{split}/shard-{index:06d}.npy     a structured array [n] of samples (sample_dtype), memory-mapped
+  DIR/{split}/meta.json                 what the shards were prepared with (sizes, source, shard count)
+  DIR/{split}/index.json                written once every shard exists: [{"file", "count"}] in shard order
+
+Every file is written to a temporary name and renamed, so a file that exists is complete: a preparation killed
+mid-way resumes by skipping the shards already there. A shard is a plain .npy of a structured dtype without
+object fields, read with allow_pickle=False.
+"""
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from mixri_jax.datasets.records import FormatError, load_json
+
+KEY_LENGTH = 32  # bytes of a scene key kept in a sample, for messages
+
+
+def sample_dtype(image_size, num_refs, num_points):
+  """The record of one training sample (SPEC 9). Occlusion flags are stored as uint8 (0/1).
+
+  query: the query crop I_0 [R, R, 3]; K_crop: K' = M K; T_m2c: metres; ref_ids: S bank views (FPS);
+  points: p [N, 3] object frame, metres; ref_uv, ref_occ: u, O [S, N] in reference pixels; query_uv,
+  query_occ: u0, O0 [N] in crop pixels, (-1, -1) outside the crop; obj_id, key, instance: where it came from.
+  """
+  R, S, N = image_size, num_refs, num_points
+  return np.dtype([
+      ('query', np.uint8, (R, R, 3)), ('K_crop', np.float32, (3, 3)), ('T_m2c', np.float32, (4, 4)),
+      ('obj_id', np.int32), ('ref_ids', np.int16, (S,)), ('points', np.float32, (N, 3)),
+      ('ref_uv', np.float32, (S, N, 2)), ('ref_occ', np.uint8, (S, N)), ('query_uv', np.float32, (N, 2)),
+      ('query_occ', np.uint8, (N,)), ('key', f'S{KEY_LENGTH}'), ('instance', np.int16)])
+
+
+def shard_name(index):
+  return f'shard-{index:06d}.npy'
+
+
+def bank_path(root, obj_id):
+  return os.path.join(root, 'banks', f'obj_{obj_id:06d}.npz')
+
+
+def bank_rgb_path(root, obj_id):
+  return os.path.join(root, 'banks', f'obj_{obj_id:06d}.rgb.npy')
+
+
+def _atomic(path, write):
+  """Calls write(file) on a temporary file beside `path`, then renames it to `path`."""
+  folder = os.path.dirname(os.path.abspath(path))
+  os.makedirs(folder, exist_ok=True)
+  handle, temporary = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path), suffix='.tmp')
+  try:
+    with os.fdopen(handle, 'wb') as f:
+      write(f)
+    os.replace(temporary, path)
+  except BaseException:
+    os.unlink(temporary)
+    raise
+
+
+def save_array(path, array):
+  """np.save(path, array) atomically."""
+  _atomic(path, lambda f: np.save(f, np.ascontiguousarray(array), allow_pickle=False))
+
+
+def save_json(path, content):
+  """JSON file written atomically."""
+  _atomic(path, lambda f: f.write(json.dumps(content, indent=1, sort_keys=True).encode()))
+
+
+def open_array(path):
+  """Memory-maps a .npy written by save_array; a missing or damaged file is a FormatError naming it."""
+  if not os.path.exists(path):
+    raise FormatError(f'{path}: no such file')
+  try:
+    return np.load(path, mmap_mode='r', allow_pickle=False)
+  except (OSError, ValueError) as error:
+    raise FormatError(f'{path}: unreadable array ({error})') from None
+
+
+def write_index(split_dir, num_shards):
+  """Writes index.json once all `num_shards` shards exist; returns whether the split is complete."""
+  paths = [os.path.join(split_dir, shard_name(i)) for i in range(num_shards)]
+  if not all(os.path.exists(p) for p in paths):
+    return False
+  save_json(os.path.join(split_dir, 'index.json'),
+            {'shards': [{'file': os.path.basename(p), 'count': int(len(open_array(p)))} for p in paths]})
+  return True
+
+
+def read_index(split_dir):
+  """The shard list [(path, count)] of a prepared split; a split still being prepared is a clear error."""
+  path = os.path.join(split_dir, 'index.json')
+  if not os.path.exists(path):
+    meta_path = os.path.join(split_dir, 'meta.json')
+    if os.path.exists(meta_path):
+      expected = load_json(meta_path).get('num_shards', '?')
+      done = sum(name.startswith('shard-') and name.endswith('.npy') for name in os.listdir(split_dir))
+      raise FormatError(f'{path}: no such file (preparation incomplete: {done} of {expected} shards)')
+    raise FormatError(f'{path}: no such file (not a prepared split; run data/prepare.py)')
+  index = load_json(path)
+  try:
+    return [(os.path.join(split_dir, s['file']), int(s['count'])) for s in index['shards']]
+  except (KeyError, TypeError) as error:
+    raise FormatError(f'{path}: bad index ({error})') from None
