@@ -1,0 +1,60 @@
+"""MixRI (paper 3.3, Fig. 2): encoder -> token sampling -> dual-attention mixer -> cost volume -> heads.
+
+Contract (docs/DESIGN.md): `MixRI(config.model).apply({'params': p}, query, refs, ref_uv, ref_occ)` returns
+{'uv': [B, N, 2] crop pixels, 'occ_logit': [B, N], 'heatmap': [B, N, H', W'] logits}, all float32.
+"""
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mixri_jax.model.encoder import Encoder
+from mixri_jax.model.grid import bilinear_sample, cell_centres, cells_to_pixels, pixels_to_cells, soft_argmax
+from mixri_jax.model.heads import Heads
+from mixri_jax.model.mixer import Mixer
+from mixri_jax.model.position import sine_encoding
+
+STRIDE = 8  # output stride of f_enc: H' = H / 8
+
+
+class MixRI(nn.Module):
+  """The MixRI network, built from `config` (the `model` section of an experiment config).
+
+  Parameters are float32; `config.dtype` ('float32' or 'bfloat16') is the compute dtype. Attention
+  softmax, the cost volume, the soft-argmax and the outputs stay float32.
+  """
+  config: Any
+
+  def setup(self):
+    c = self.config
+    dtype = jnp.dtype(c.dtype)
+    self.encoder = Encoder(c.dim, c.rotations, c.stem_fields, tuple(c.stage_fields), tuple(c.stage_strides),
+                           c.blocks_per_stage, dtype)
+    self.mixer = Mixer(c.num_heads, c.mlp_ratio, c.mixer_iters, c.sap_iters, c.saf_iters, c.marq_iters,
+                       c.use_sap, c.use_saf, c.use_marq, dtype)
+    self.heads = Heads(c.head_channels, c.head_layers, c.point_kernel, dtype)
+
+  def encode(self, images):
+    """f_enc: uint8 images [..., H, W, 3] -> rotation-invariant features F [..., H/8, W/8, D]."""
+    lead = images.shape[:-3]
+    features = self.encoder(images.reshape(-1, *images.shape[-3:]))
+    return features.reshape(*lead, *features.shape[1:])
+
+  def __call__(self, query, refs, ref_uv, ref_occ):
+    """query: I_0 [B, H, W, 3] uint8; refs: I_1..I_S [B, S, H, W, 3] uint8; ref_uv: u_{i,k} [B, S, N, 2]
+    reference pixels; ref_occ: O_{i,k} [B, S, N] float32 (1 = occluded). Returns the contract's dict."""
+    batch, num_refs = refs.shape[:2]
+    features = self.encode(jnp.concatenate([query[:, None], refs], axis=1))  # one pass for S + 1 images
+    query_map, ref_maps = features[:, 0], features[:, 1:]
+    height, width, dim = query_map.shape[1:]
+
+    ref_cells = pixels_to_cells(ref_uv.astype(jnp.float32), STRIDE)
+    tokens = jax.vmap(jax.vmap(bilinear_sample))(ref_maps, ref_cells)        # F^ [B, S, N, D]
+    tokens = tokens + sine_encoding(ref_cells, dim).astype(tokens.dtype)
+    query_map = query_map + sine_encoding(cell_centres(height, width), dim).astype(query_map.dtype)
+
+    fused, query_tokens = self.mixer(tokens, ref_occ < 0.5, query_map.reshape(batch, height * width, dim))
+    heatmap, occ_logit = self.heads(fused, query_tokens.reshape(batch, height, width, dim))
+    cells = soft_argmax(heatmap, self.config.softargmax_temperature, self.config.softargmax_radius)
+    return {'uv': cells_to_pixels(cells, STRIDE), 'occ_logit': occ_logit, 'heatmap': heatmap}
