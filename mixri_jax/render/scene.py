@@ -14,7 +14,7 @@ from mixri_jax.geometry.camera import pixel_centres, pixel_rays, project
 from mixri_jax.geometry.rotations import transform_points
 from mixri_jax.mesh import Mesh
 from mixri_jax.render.raycast import BACKENDS
-from mixri_jax.render.shading import Light, albedo, lambert
+from mixri_jax.render.shading import Light, albedo, face_attributes, lambert
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,24 +28,17 @@ class Render:
 
 @functools.lru_cache(maxsize=16)
 def _camera_rays(K_bytes: bytes, height: int, width: int) -> np.ndarray:
-  """Camera-frame rays of every pixel centre, z = 1: [H, W, 3] float32 (cached: banks reuse one camera)."""
+  """Camera-frame rays of every pixel centre, z = 1: [H * W, 3] float32, row-major (cached: banks and scene
+  sets reuse one camera)."""
   K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
-  rays = pixel_rays(pixel_centres(height, width), K).astype(np.float32)
+  rays = pixel_rays(pixel_centres(height, width), K).astype(np.float32).reshape(-1, 3)
   rays.setflags(write=False)
   return rays
 
 
-def _face_normals(mesh: Mesh) -> np.ndarray:
-  """Unit normals [F, 3] float32 of the faces, object frame (zero for degenerate faces)."""
-  corners = mesh.vertices[mesh.faces]
-  normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-  length = np.linalg.norm(normals, axis=1, keepdims=True)
-  return (normals / np.where(length > 0, length, 1)).astype(np.float32)
-
-
 def _pixel_window(mesh: Mesh, T_m2c: np.ndarray, K: np.ndarray, height: int, width: int):
-  """Rows and columns (slices) that can see the object: the projected bounding box, or the whole image when
-  a box corner is not in front of the camera (the projection of a box is only bounded when it is)."""
+  """Rows and columns (slices) of the pixels that can see the object: its projected bounding box, or the whole
+  image when a box corner is not in front of the camera (the projection of a box is only bounded when it is)."""
   low, high = mesh.vertices.min(axis=0).astype(np.float64), mesh.vertices.max(axis=0).astype(np.float64)
   corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
   corners = transform_points(T_m2c, corners)
@@ -53,9 +46,9 @@ def _pixel_window(mesh: Mesh, T_m2c: np.ndarray, K: np.ndarray, height: int, wid
     return slice(0, height), slice(0, width)
   uv = project(corners, K)
   # Pixels whose centre lies inside [min, max]; one pixel of margin guards the rounding.
-  c0, r0 = np.floor(uv.min(axis=0)).astype(int) - 1
-  c1, r1 = np.ceil(uv.max(axis=0)).astype(int) + 2
-  return slice(max(r0, 0), max(min(r1, height), 0)), slice(max(c0, 0), max(min(c1, width), 0))
+  c0, r0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - 1, 0, [width, height])
+  c1, r1 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, [c0, r0], [width, height])
+  return slice(int(r0), int(r1)), slice(int(c0), int(c1))
 
 
 def render_scene(meshes, poses, K, height: int, width: int, light: Light | None = None,
@@ -76,36 +69,39 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
   if len(poses) != len(meshes):
     raise ValueError(f'render_scene: {len(meshes)} meshes but {len(poses)} poses')
   rays = _camera_rays(K.tobytes(), height, width)
-  depth = np.full((height, width), np.inf, dtype=np.float64 if backend == 'reference' else np.float32)
-  instance = np.full((height, width), -1, dtype=np.int32)
-  face = np.full((height, width), -1, dtype=np.int64)
-  barycentric = np.zeros((height, width, 2), dtype=depth.dtype)
+  # Flat per-pixel z-buffer: depth, which object, which face, where on it.
+  depth = np.full(height * width, np.inf, dtype=np.float64 if backend == 'reference' else np.float32)
+  instance = np.full(height * width, -1, dtype=np.int32)
+  face = np.zeros(height * width, dtype=np.int64)
+  barycentric = np.zeros((height * width, 2), dtype=depth.dtype)
   for index, (mesh, T_m2c) in enumerate(zip(meshes, poses)):
     rows, cols = _pixel_window(mesh, T_m2c, K, height, width)
-    window = rays[rows, cols].reshape(-1, 3)
-    if len(window) == 0:
+    window_width = cols.stop - cols.start
+    if rows.stop == rows.start or window_width == 0:
       continue
     R, t = T_m2c[:3, :3], T_m2c[:3, 3]
     # Rays in the object frame: origin R^T (0 - t), direction R^T d (row vectors: d @ R); t stays the depth.
-    origins = np.broadcast_to(-(R.T @ t), window.shape)
-    hit_t, hit_face, hit_barycentric = cast(mesh, origins, window @ R.astype(window.dtype))
-    shape = (rows.stop - rows.start, cols.stop - cols.start)
-    hit_t = hit_t.reshape(shape)
-    closer = hit_t < depth[rows, cols]
-    depth[rows, cols] = np.where(closer, hit_t, depth[rows, cols])
-    instance[rows, cols] = np.where(closer, index, instance[rows, cols])
-    face[rows, cols] = np.where(closer, hit_face.reshape(shape), face[rows, cols])
-    barycentric[rows, cols] = np.where(closer[..., None], hit_barycentric.reshape(shape + (2,)),
-                                       barycentric[rows, cols])
-  rgb = np.zeros((height, width, 3), dtype=np.uint8) if background is None else background.astype(np.uint8).copy()
+    directions = rays.reshape(height, width, 3)[rows, cols].reshape(-1, 3) @ R.astype(np.float32)
+    hit_t, hit_face, hit_barycentric = cast(mesh, np.broadcast_to(-(R.T @ t), directions.shape), directions)
+    current = depth.reshape(height, width)[rows, cols].reshape(-1)
+    closer = np.flatnonzero(hit_t < current)  # misses have t = inf
+    pixels = (rows.start + closer // window_width) * width + cols.start + closer % window_width
+    depth[pixels] = hit_t[closer]
+    instance[pixels] = index
+    face[pixels] = hit_face[closer]
+    barycentric[pixels] = hit_barycentric[closer]
+  rgb = np.zeros((height * width, 3), dtype=np.uint8) if background is None else \
+      np.asarray(background, dtype=np.uint8).reshape(-1, 3).copy()
   for index, (mesh, T_m2c) in enumerate(zip(meshes, poses)):
-    visible = instance == index
-    if not visible.any():
+    pixels = np.flatnonzero(instance == index)
+    if len(pixels) == 0:
       continue
-    faces = face[visible]
-    normals = _face_normals(mesh)[faces] @ T_m2c[:3, :3].T.astype(np.float32)
+    faces = face[pixels]
+    normals = face_attributes(mesh).normals[faces] @ T_m2c[:3, :3].T.astype(np.float32)
     # Turn each normal towards the camera: n . ray must be negative.
-    normals *= -np.sign(np.sum(normals * rays[visible], axis=-1, keepdims=True) + 1e-12)
-    rgb[visible] = lambert(albedo(mesh, faces, barycentric[visible]), normals, light)
+    flip = np.einsum('ij,ij->i', normals, rays[pixels]) > 0
+    normals[flip] *= -1
+    rgb[pixels] = lambert(albedo(mesh, faces, barycentric[pixels]), normals, light)
   depth = np.where(instance >= 0, depth, 0).astype(np.float32)
-  return Render(rgb=rgb, depth=depth, instance=instance)
+  return Render(rgb=rgb.reshape(height, width, 3), depth=depth.reshape(height, width),
+                instance=instance.reshape(height, width))
