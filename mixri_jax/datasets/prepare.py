@@ -57,19 +57,21 @@ class Banks:
     self._cache = collections.OrderedDict()
 
   def ensure(self, obj_id):
-    """Renders and stores the bank of `obj_id` unless both of its files exist; returns it if rendered."""
+    """Renders and stores the bank of `obj_id` unless both of its files exist."""
     if os.path.exists(shards.bank_path(self.out, obj_id)) and os.path.exists(shards.bank_rgb_path(self.out, obj_id)):
-      return None
+      return
     bank = refs.render_bank(self.source.load_mesh(obj_id), size=self.image_size)
     bank.save(shards.bank_path(self.out, obj_id))
     shards.save_array(shards.bank_rgb_path(self.out, obj_id), bank.rgb)
-    return bank
 
   def get(self, obj_id):
+    """The bank as stored (depth quantised by RefBank.save), whichever process rendered it: samples must not
+    depend on that."""
     if obj_id in self._cache:
       self._cache.move_to_end(obj_id)
       return self._cache[obj_id]
-    bank = self.ensure(obj_id) or refs.RefBank.load(shards.bank_path(self.out, obj_id))
+    self.ensure(obj_id)
+    bank = refs.RefBank.load(shards.bank_path(self.out, obj_id))
     if bank.rgb.shape[1] != self.image_size:
       raise ValueError(f'{shards.bank_path(self.out, obj_id)}: bank of {bank.rgb.shape[1]} px, config wants '
                        f'{self.image_size}')

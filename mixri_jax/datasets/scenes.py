@@ -21,7 +21,8 @@ REFERENCE_WIDTH = 640  # the width the focal range below is given for
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
   """Scene randomisation. focal: fy range in pixels at 640 px width; depth: object-centre z range (metres);
-  objects / distractors: (min, max) counts per image; background_depth: z of the background plane (metres)."""
+  objects / distractors: (min, max) counts per image; background_depth: z of the background plane (metres);
+  light: a fixed render.Light, or None for a random one per image."""
   height: int = 480
   width: int = 640
   objects: tuple = (3, 6)
@@ -30,6 +31,7 @@ class SceneConfig:
   depth: tuple = (0.45, 1.4)
   background_depth: tuple = (1.6, 3.0)
   texture_size: int = 128  # texel tiles of distractors and of the background
+  light: Light | None = None
 
 
 def random_intrinsics(rng, config):
@@ -134,7 +136,7 @@ def render_random_scene(rng, meshes, key, config=SceneConfig()):
     poses.append(make_pose(R, centre - R @ mesh.centre))
     scene_meshes.append(mesh)
   background, background_pose = _background(rng, K, config)
-  light = Light.random(rng)
+  light = config.light or Light.random(rng)
   render = render_scene(scene_meshes + [background], np.stack(poses + [background_pose]), K, config.height,
                         config.width, light)
   instances = []

@@ -1,0 +1,57 @@
+"""Generates a synthetic dataset of procedural (or your own) objects.
+
+  --kind train: MegaPose-GSO layout (as hosted by BOP) for data/prepare.py:
+      python data/make_synthetic.py --kind train --out data/my_train --num_objects 200 --num_images 2000
+  --kind bop: a BOP test set of novel objects, with CNOS-format detections (DIR/detections_cnos.json):
+      python data/make_synthetic.py --kind bop --out data/my_bop --num_objects 10 --num_images 50
+
+Objects of each kind (and split) come from disjoint id ranges and seeds: a test object is never a training
+object. --meshes DIR uses your meshes (obj, ply or glb in metres; one file per object directly in DIR, or one
+sub-folder per object) instead of generated ones.
+"""
+from absl import app, flags
+
+from mixri_jax.datasets import bop_synthetic, scenes, synthetic
+
+_KIND = flags.DEFINE_enum('kind', 'train', ['train', 'bop'], 'Training data (MegaPose-GSO) or a BOP test set.')
+_OUT = flags.DEFINE_string('out', None, 'Output folder.', required=True)
+_NUM_OBJECTS = flags.DEFINE_integer('num_objects', 20, 'Generated objects (ignored with --meshes).')
+_NUM_IMAGES = flags.DEFINE_integer('num_images', 100, 'Rendered images.')
+_SEED = flags.DEFINE_integer('seed', 0, 'Seed of objects and scenes.')
+_MESHES = flags.DEFINE_string('meshes', None, 'Folder of your meshes (metres) to use instead of generated objects.')
+_SPLIT = flags.DEFINE_enum('split', 'train', ['train', 'val'], '--kind train: object id range (train or held-out val).')
+_HEIGHT = flags.DEFINE_integer('height', 480, 'Image height.')
+_WIDTH = flags.DEFINE_integer('width', 640, 'Image width.')
+_OBJECTS_PER_IMAGE = flags.DEFINE_list('objects_per_image', ['3', '6'], 'Min and max objects per image.')
+_TEXTURE_SIZE = flags.DEFINE_integer('texture_size', 256, 'Pixels of each of the six texture tiles of an object.')
+_IMAGES_PER_SHARD = flags.DEFINE_integer('images_per_shard', 100, '--kind train: images per tar shard.')
+_IMAGES_PER_SCENE = flags.DEFINE_integer('images_per_scene', 10, '--kind bop: images per BOP scene folder.')
+_BOX_NOISE = flags.DEFINE_float('box_noise', 0.0, '--kind bop: std of detection box sides, fraction of the box.')
+_FALSE_POSITIVES = flags.DEFINE_float('false_positives', 0.0, '--kind bop: mean false detections per image.')
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+  split = _SPLIT.value if _KIND.value == 'train' else 'test'
+  if _MESHES.value:
+    meshes = synthetic.user_meshes(_MESHES.value, split)
+  else:
+    meshes = synthetic.generated_meshes(_SEED.value, synthetic.object_ids(split, _NUM_OBJECTS.value),
+                                        _TEXTURE_SIZE.value, progress=True)
+  low, high = (int(v) for v in _OBJECTS_PER_IMAGE.value)
+  config = scenes.SceneConfig(height=_HEIGHT.value, width=_WIDTH.value, objects=(low, high),
+                              texture_size=max(32, _TEXTURE_SIZE.value // 2))
+  if _KIND.value == 'train':
+    synthetic.write_training_set(_OUT.value, meshes, _NUM_IMAGES.value, _SEED.value, split, config,
+                                 _IMAGES_PER_SHARD.value)
+    print(f'wrote {_NUM_IMAGES.value} images of {len(meshes)} objects to {_OUT.value} (MegaPose-GSO layout)')
+  else:
+    detections = bop_synthetic.write_bop_test_set(_OUT.value, meshes, _NUM_IMAGES.value, _SEED.value, config,
+                                                  _IMAGES_PER_SCENE.value, _BOX_NOISE.value, _FALSE_POSITIVES.value)
+    print(f'wrote a BOP test set of {_NUM_IMAGES.value} images, {len(meshes)} objects to {_OUT.value}; '
+          f'detections: {detections}')
+
+
+if __name__ == '__main__':
+  app.run(main)

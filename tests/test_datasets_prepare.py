@@ -1,0 +1,142 @@
+"""Synthetic objects and scenes, and prepared samples: correspondences agree with the pose and with the
+pixels; preparation is atomic and resumable."""
+import os
+
+import numpy as np
+import pytest
+
+from mixri_jax import refs
+from mixri_jax.config import load_config
+from mixri_jax.datasets import objects, prepare, scenes, shards, synthetic, textures
+from mixri_jax.geometry import camera
+from mixri_jax.geometry.rotations import transform_points
+from mixri_jax.mesh import Mesh
+from mixri_jax.render import Light, render_scene
+
+FLAT = Light(ambient=1.0, diffuse=0.0)  # colour = albedo: the same surface looks the same in every view
+
+
+def test_objects_are_pure_functions_of_their_seed():
+  a, b = (objects.make_object(objects.object_seed(7, 3), texture_size=16) for _ in range(2))
+  np.testing.assert_array_equal(a.vertices, b.vertices)
+  np.testing.assert_array_equal(a.texture if a.texture is not None else a.vertex_colors,
+                                b.texture if b.texture is not None else b.vertex_colors)
+  c = objects.make_object(objects.object_seed(7, 4), texture_size=16)
+  assert a.vertices.shape != c.vertices.shape or not np.array_equal(a.vertices, c.vertices)
+  for obj_id in range(1, 9):
+    mesh = objects.make_object(objects.object_seed(0, obj_id), texture_size=16)
+    assert np.ptp(mesh.vertices, axis=0).max() == pytest.approx(objects.OBJECT_SIZE, rel=1e-5)
+    np.testing.assert_allclose(mesh.centre, 0, atol=1e-6)
+
+
+def test_split_id_ranges_are_disjoint():
+  ids = {split: set(synthetic.object_ids(split, 100_000)) for split in ('train', 'val', 'test')}
+  assert not ids['train'] & ids['val'] and not ids['train'] & ids['test'] and not ids['val'] & ids['test']
+  with pytest.raises(ValueError):
+    synthetic.object_ids('train', 100_001)
+
+
+def test_scene_masks_and_depth_agree_with_a_full_render():
+  meshes = synthetic.generated_meshes(0, [1, 2, 3], texture_size=16)
+  config = scenes.SceneConfig(height=60, width=80, objects=(3, 3), texture_size=16)
+  scene = scenes.render_random_scene(np.random.default_rng(0), meshes, 'k', config)
+  assert scene.rgb.shape == (60, 80, 3) and scene.depth.shape == (60, 80)
+  for instance in scene.instances:
+    alone = render_scene([meshes[instance.obj_id]], instance.T_m2c[None], scene.K, 60, 80)
+    np.testing.assert_array_equal(instance.mask, alone.instance == 0)  # the windowed amodal render
+    assert not (instance.mask_visib & ~instance.mask).any()
+    assert instance.visib_fract == pytest.approx(instance.mask_visib.sum() / max(instance.mask.sum(), 1))
+    np.testing.assert_allclose(scene.depth[instance.mask_visib], alone.depth[instance.mask_visib], atol=1e-5)
+
+
+def _smooth_object():
+  """A generated shape with a smooth texture, so that colours can be compared after resampling."""
+  mesh = objects.make_object(objects.object_seed(1, 1), texture_size=16)
+  while mesh.texture is None:
+    mesh = objects.make_object(objects.object_seed(1, mesh.vertices.shape[0]), texture_size=16)
+  texture = textures.random_texture(np.random.default_rng(0), 256, 'gradient')
+  return Mesh(vertices=mesh.vertices, faces=mesh.faces, uv=mesh.uv, texture=texture)
+
+
+def test_prepared_sample_is_consistent():
+  config = load_config('configs/tiny.py', {'image_size': 96, 'num_points': 64})
+  mesh = _smooth_object()
+  scene_config = scenes.SceneConfig(height=120, width=160, objects=(1, 1), distractors=(1, 2), depth=(0.35, 0.4),
+                                    light=FLAT)
+  scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
+  bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
+  record = prepare.make_sample(scene, 0, bank, config, np.random.default_rng(0))
+  visible = record['query_occ'] == 0
+  assert visible.sum() >= 10
+  # Projecting p with the query pose and K' gives u0.
+  in_camera = transform_points(record['T_m2c'].astype(np.float64), record['points'].astype(np.float64))
+  uv = camera.project(in_camera, record['K_crop'].astype(np.float64))
+  assert np.abs(uv[visible] - record['query_uv'][visible]).max() < 0.5
+  assert (record['query_uv'][~visible] == -1).all() or (record['query_occ'][~visible] == 1).all()
+  # The query colour at u0 is the reference colour at u for points visible in both.
+  query_colour = camera.bilinear_sample(record['query'], record['query_uv'][visible])
+  differences = []
+  for s, view in enumerate(record['ref_ids']):
+    both = visible & (record['ref_occ'][s] == 0)
+    reference_colour = camera.bilinear_sample(bank.rgb[view], record['ref_uv'][s][both])
+    differences.append(np.abs(query_colour[both[visible]] - reference_colour).max(axis=1))
+  differences = np.concatenate(differences)
+  assert len(differences) >= 10
+  assert np.median(differences) < 12 and np.mean(differences < 30) > 0.9
+
+
+def _source(tmp_path, num_images=4, images_per_shard=2):
+  meshes = synthetic.generated_meshes(0, synthetic.object_ids('train', 2), texture_size=16)
+  config = scenes.SceneConfig(height=90, width=120, objects=(2, 2), texture_size=16)
+  return synthetic.write_training_set(str(tmp_path / 'source'), meshes, num_images, 0, 'train', config,
+                                      images_per_shard, progress=False)
+
+
+def _same_file(a, b):
+  with open(a, 'rb') as file_a, open(b, 'rb') as file_b:
+    return file_a.read() == file_b.read()
+
+
+def test_killed_preparation_leaves_no_partial_shard_and_resumes(tmp_path, monkeypatch):
+  config = load_config('configs/tiny.py')
+  source = _source(tmp_path)
+  out = str(tmp_path / 'prepared')
+  real_save = np.save
+  calls = []
+
+  def killed_on_second_shard(file, array, **kwargs):
+    calls.append(array.dtype)
+    if len(calls) == 4:  # the rgb copies of the two banks, shard 0, then shard 1 dies half-written
+      file.write(b'partial bytes')
+      raise KeyboardInterrupt
+    return real_save(file, array, **kwargs)
+
+  monkeypatch.setattr(np, 'save', killed_on_second_shard)
+  with pytest.raises(KeyboardInterrupt):
+    prepare.prepare_split(source, out, config, progress=False)
+  monkeypatch.setattr(np, 'save', real_save)
+  assert sorted(os.listdir(os.path.join(out, 'train'))) == ['meta.json', 'shard-000000.npy']
+  with pytest.raises(ValueError, match='preparation incomplete: 1 of 2 shards'):
+    shards.read_index(os.path.join(out, 'train'))
+  first = os.stat(os.path.join(out, 'train', 'shard-000000.npy')).st_mtime_ns
+  assert prepare.prepare_split(source, out, config, progress=False)
+  assert os.stat(os.path.join(out, 'train', 'shard-000000.npy')).st_mtime_ns == first  # skipped, not redone
+  # The resumed result is the one of an uninterrupted run.
+  clean = str(tmp_path / 'clean')
+  prepare.prepare_split(source, clean, config, progress=False)
+  for name in ('shard-000000.npy', 'shard-000001.npy'):
+    assert _same_file(os.path.join(out, 'train', name), os.path.join(clean, 'train', name))
+
+
+def test_split_across_processes_equals_one_process(tmp_path):
+  config = load_config('configs/tiny.py')
+  source = _source(tmp_path, num_images=6)
+  parts = str(tmp_path / 'parts')
+  assert not prepare.prepare_split(source, parts, config, shard_index=1, num_shards=2, progress=False)
+  assert prepare.prepare_split(source, parts, config, shard_index=0, num_shards=2, progress=False)
+  whole = str(tmp_path / 'whole')
+  prepare.prepare_split(source, whole, config, progress=False)
+  a, b = shards.read_index(os.path.join(parts, 'train')), shards.read_index(os.path.join(whole, 'train'))
+  assert [count for _, count in a] == [count for _, count in b]
+  for (path_a, _), (path_b, _) in zip(a, b):
+    assert _same_file(path_a, path_b)
