@@ -1,0 +1,129 @@
+"""The loader: contract shapes, determinism in (seed, step), per-host slices, prefetch, bad samples; the
+embedded synthetic dataset; the query augmentations."""
+import os
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from mixri_jax.config import load_config
+from mixri_jax.datasets import augment, embedded, loader, shards
+
+
+@pytest.fixture(scope='module')
+def config(tmp_path_factory):
+  """The tiny config on its embedded synthetic dataset, generated once for this module."""
+  root = str(tmp_path_factory.mktemp('synthetic'))
+  c = load_config('configs/tiny.py', {'data.synthetic_dir': root})
+  c.unlock()
+  c.data.dataset_dir = embedded.ensure_synthetic(c, progress=False)
+  c.lock()
+  return c
+
+
+def _copy(config, tmp_path):
+  """A private copy of the prepared dataset (tests that damage it), and a config pointing at it."""
+  target = str(tmp_path / 'prepared')
+  shutil.copytree(config.data.dataset_dir, target)
+  c = load_config('configs/tiny.py', {'data.dataset_dir': target, 'data.synthetic_dir': config.data.synthetic_dir})
+  return c
+
+
+def _equal(a, b):
+  return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_batches_follow_the_contract(config):
+  batch = loader.Loader(config).batch(0)
+  B, S, N, R = config.batch_size, config.num_refs, config.num_points, config.image_size
+  expected = {'query': ((B, R, R, 3), np.uint8), 'refs': ((B, S, R, R, 3), np.uint8),
+              'ref_uv': ((B, S, N, 2), np.float32), 'ref_occ': ((B, S, N), np.float32),
+              'query_uv': ((B, N, 2), np.float32), 'query_occ': ((B, N), np.float32),
+              'points': ((B, N, 3), np.float32), 'K_crop': ((B, 3, 3), np.float32), 'T_m2c': ((B, 4, 4), np.float32)}
+  assert {k: (v.shape, v.dtype) for k, v in batch.items()} == expected
+  assert set(np.unique(batch['query_occ'])) <= {0.0, 1.0}
+  np.testing.assert_array_equal(batch['query_uv'][batch['query_occ'] == 0].min() >= -0.5, True)
+  assert batch['refs'].any(axis=(2, 3, 4)).all()  # every reference shows the object
+
+
+def test_the_embedded_dataset_is_reused(config, monkeypatch):
+  def fail(*args, **kwargs):
+    raise AssertionError('regenerated an existing dataset')
+  monkeypatch.setattr(embedded.synthetic, 'write_training_set', fail)
+  monkeypatch.setattr(embedded.prepare, 'prepare_split', fail)
+  assert embedded.ensure_synthetic(config, progress=False) == config.data.dataset_dir
+  assert loader.Loader(config, 'val').num_samples > 0
+
+
+def test_same_seed_and_step_give_the_same_batch(config):
+  a, b = loader.Loader(config), loader.Loader(config)
+  assert _equal(a.batch(3), b.batch(3))
+  assert not _equal(a.batch(3), a.batch(4))
+  iterator = a.iterate(2)
+  assert _equal(next(iterator), b.batch(2)) and _equal(next(iterator), b.batch(3))
+  iterator.close()
+  c = config.copy_and_resolve_references()
+  c.seed = 1
+  assert not _equal(loader.Loader(c).batch(3), a.batch(3))
+
+
+def test_two_processes_read_halves_of_the_global_batch(config):
+  whole = loader.Loader(config).batch(5)
+  halves = [loader.Loader(config, process_index=i, process_count=2).batch(5) for i in range(2)]
+  assert all(h['query'].shape[0] == config.batch_size // 2 for h in halves)
+  assert _equal(whole, {k: np.concatenate([h[k] for h in halves]) for k in whole})
+
+
+def test_epochs_cover_every_sample(config):
+  data = loader.Loader(config, 'val')
+  c = config.copy_and_resolve_references()
+  c.batch_size = data.num_samples
+  seen = loader.Loader(c, 'val').batch(0)['points']
+  flat = [tuple(x.ravel()[:6]) for x in seen]
+  assert len(set(flat)) == data.num_samples  # one epoch: each sample once
+
+
+def test_corrupt_shard_is_skipped_with_a_warning_then_an_error(config, tmp_path):
+  c = _copy(config, tmp_path)
+  path = shards.read_index(os.path.join(c.data.dataset_dir, 'train'))[0][0]
+  with open(path, 'r+b') as f:
+    f.truncate(os.path.getsize(path) // 2)
+  data = loader.Loader(c)
+  with pytest.warns(UserWarning, match=path):
+    batches = [data.batch(step) for step in range(3)]
+  assert all(b['query'].shape[0] == c.batch_size for b in batches)
+  assert 0 < len(data.bad_samples) <= c.data.max_bad_samples
+  c.data.max_bad_samples = 0
+  with warnings.catch_warnings(), pytest.raises(RuntimeError, match='max_bad_samples=0'):
+    warnings.simplefilter('ignore')
+    [loader.Loader(c).batch(step) for step in range(3)]
+
+
+def test_missing_bank_is_a_bad_sample(config, tmp_path):
+  c = _copy(config, tmp_path)
+  bank = sorted(f for f in os.listdir(os.path.join(c.data.dataset_dir, 'banks')) if f.endswith('.rgb.npy'))[0]
+  os.remove(os.path.join(c.data.dataset_dir, 'banks', bank))
+  with pytest.warns(UserWarning, match=bank):
+    for step in range(4):
+      loader.Loader(c).batch(step)
+
+
+def test_a_mismatched_config_is_refused(config):
+  c = config.copy_and_resolve_references()
+  c.num_points = config.num_points * 2
+  with pytest.raises(ValueError, match='meta.json: prepared with num_points'):
+    loader.Loader(c)
+
+
+def test_augmentation_is_pure_and_keeps_the_masked_background():
+  rng = np.random.default_rng(0)
+  image = rng.integers(1, 256, (32, 32, 3), dtype=np.uint8)
+  image[:8] = 0
+  for seed in range(20):
+    a = augment.augment_query(image, np.random.default_rng(seed), p=1.0)
+    np.testing.assert_array_equal(a, augment.augment_query(image, np.random.default_rng(seed), p=1.0))
+    assert a.dtype == np.uint8 and a.shape == image.shape and (a[:8] == 0).all()
+  assert augment.augment_query(image, rng, p=0.0) is image
+  changed = [not np.array_equal(augment.augment_query(image, np.random.default_rng(s)), image) for s in range(200)]
+  assert 0.6 < np.mean(changed) < 0.85  # the chain (p = 0.8) changes the image unless all its steps are skipped
