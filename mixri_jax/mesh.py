@@ -1,5 +1,6 @@
 """Object meshes: loading (obj, ply, glb via trimesh), units and colours, in the form the renderer reads."""
 import dataclasses
+import functools
 import os
 import warnings
 
@@ -35,13 +36,17 @@ class Mesh:
     if sum(sources) != 1 or (self.texture is not None) != (self.uv is not None):
       raise ValueError(f'{self.name or "mesh"}: needs exactly one colour source (uv + texture, vertex or face colours)')
 
+  @functools.cached_property
+  def bounds(self) -> np.ndarray:
+    """Axis-aligned bounding box: [2, 3] float64 (min, max), metres."""
+    return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]).astype(np.float64)
+
   @property
   def centre(self) -> np.ndarray:
     """Centre of the axis-aligned bounding box: [3] float64, metres."""
-    vertices = self.vertices.astype(np.float64)
-    return (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    return self.bounds.mean(axis=0)
 
-  @property
+  @functools.cached_property
   def radius(self) -> float:
     """Radius of the bounding sphere around `centre` (metres): every vertex lies inside it."""
     return float(np.linalg.norm(self.vertices.astype(np.float64) - self.centre, axis=1).max())

@@ -66,7 +66,8 @@ class RefBank:
     os.makedirs(folder, exist_ok=True)
     handle, temporary = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path), suffix='.tmp')
     try:
-      with os.fdopen(handle, 'wb') as file, zipfile.ZipFile(file, 'w', zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+      with os.fdopen(handle, 'wb') as file, \
+          zipfile.ZipFile(file, 'w', zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         for name, array in arrays.items():
           with archive.open(name + '.npy', 'w', force_zip64=True) as member:
             np.lib.format.write_array(member, np.asarray(array), allow_pickle=False)
@@ -98,7 +99,7 @@ def view_cameras(mesh: Mesh, directions: np.ndarray, size: int = 224, distance_f
   about 550 px at 224, close to the cameras of the BOP datasets. Returns K [V, 3, 3], T_m2c [V, 4, 4] float64.
   """
   if distance_factor <= 1:
-    raise ValueError(f'view_cameras: the camera must be outside the bounding sphere (distance_factor={distance_factor})')
+    raise ValueError(f'view_cameras: distance_factor={distance_factor} puts the camera inside the bounding sphere')
   centre, radius = mesh.centre, mesh.radius
   focal = size / 2 * np.sqrt(distance_factor ** 2 - 1)
   K = np.array([[focal, 0, (size - 1) / 2], [0, focal, (size - 1) / 2], [0, 0, 1]])

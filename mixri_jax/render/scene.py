@@ -39,7 +39,7 @@ def _camera_rays(K_bytes: bytes, height: int, width: int) -> np.ndarray:
 def _pixel_window(mesh: Mesh, T_m2c: np.ndarray, K: np.ndarray, height: int, width: int):
   """Rows and columns (slices) of the pixels that can see the object: its projected bounding box, or the whole
   image when a box corner is not in front of the camera (the projection of a box is only bounded when it is)."""
-  low, high = mesh.vertices.min(axis=0).astype(np.float64), mesh.vertices.max(axis=0).astype(np.float64)
+  low, high = mesh.bounds
   corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
   corners = transform_points(T_m2c, corners)
   if np.any(corners[:, 2] <= 1e-9):
@@ -69,11 +69,12 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
   if len(poses) != len(meshes):
     raise ValueError(f'render_scene: {len(meshes)} meshes but {len(poses)} poses')
   rays = _camera_rays(K.tobytes(), height, width)
-  # Flat per-pixel z-buffer: depth, which object, which face, where on it.
+  # Flat per-pixel z-buffer: depth, which object, which face, where on it. (Flat arrays and np.take: row
+  # gathers and scatters of 2-D arrays cost ten times more in NumPy.)
   depth = np.full(height * width, np.inf, dtype=np.float64 if backend == 'reference' else np.float32)
   instance = np.full(height * width, -1, dtype=np.int32)
   face = np.zeros(height * width, dtype=np.int64)
-  barycentric = np.zeros((height * width, 2), dtype=depth.dtype)
+  b1, b2 = np.zeros_like(depth), np.zeros_like(depth)
   for index, (mesh, T_m2c) in enumerate(zip(meshes, poses)):
     rows, cols = _pixel_window(mesh, T_m2c, K, height, width)
     window_width = cols.stop - cols.start
@@ -82,14 +83,16 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
     R, t = T_m2c[:3, :3], T_m2c[:3, 3]
     # Rays in the object frame: origin R^T (0 - t), direction R^T d (row vectors: d @ R); t stays the depth.
     directions = rays.reshape(height, width, 3)[rows, cols].reshape(-1, 3) @ R.astype(np.float32)
-    hit_t, hit_face, hit_barycentric = cast(mesh, np.broadcast_to(-(R.T @ t), directions.shape), directions)
+    origins = np.tile((-(R.T @ t)).astype(directions.dtype), (len(directions), 1))
+    hit_t, hit_face, hit_barycentric = cast(mesh, origins, directions)
     current = depth.reshape(height, width)[rows, cols].reshape(-1)
     closer = np.flatnonzero(hit_t < current)  # misses have t = inf
     pixels = (rows.start + closer // window_width) * width + cols.start + closer % window_width
     depth[pixels] = hit_t[closer]
     instance[pixels] = index
     face[pixels] = hit_face[closer]
-    barycentric[pixels] = hit_barycentric[closer]
+    b1[pixels] = np.take(hit_barycentric[:, 0], closer)
+    b2[pixels] = np.take(hit_barycentric[:, 1], closer)
   rgb = np.zeros((height * width, 3), dtype=np.uint8) if background is None else \
       np.asarray(background, dtype=np.uint8).reshape(-1, 3).copy()
   for index, (mesh, T_m2c) in enumerate(zip(meshes, poses)):
@@ -97,11 +100,13 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
     if len(pixels) == 0:
       continue
     faces = face[pixels]
-    normals = face_attributes(mesh).normals[faces] @ T_m2c[:3, :3].T.astype(np.float32)
+    normals = np.take(face_attributes(mesh).normals, faces, axis=0) @ T_m2c[:3, :3].T.astype(np.float32)
     # Turn each normal towards the camera: n . ray must be negative.
-    flip = np.einsum('ij,ij->i', normals, rays[pixels]) > 0
+    flip = np.einsum('ij,ij->i', normals, np.take(rays, pixels, axis=0)) > 0
     normals[flip] *= -1
-    rgb[pixels] = lambert(albedo(mesh, faces, barycentric[pixels]), normals, light)
-  depth = np.where(instance >= 0, depth, 0).astype(np.float32)
+    barycentric = np.stack([b1[pixels], b2[pixels]], axis=-1)
+    rgb[pixels] = lambert(albedo(mesh, faces, barycentric), normals, light)
+  depth[instance < 0] = 0
+  depth = depth.astype(np.float32)
   return Render(rgb=rgb.reshape(height, width, 3), depth=depth.reshape(height, width),
                 instance=instance.reshape(height, width))

@@ -76,8 +76,8 @@ def albedo(mesh: Mesh, face: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
   """
   attributes = face_attributes(mesh)
   if attributes.colors is not None:
-    return _interpolate(attributes.colors[face], barycentric)
-  uv = _interpolate(attributes.uv[face], barycentric) % 1.0
+    return _interpolate(np.take(attributes.colors, face, axis=0), barycentric)
+  uv = _interpolate(np.take(attributes.uv, face, axis=0), barycentric) % 1.0
   height, width = mesh.texture.shape[:2]
   # Texel (r, c) covers uv [c, c + 1] / W x [1 - (r + 1) / H, 1 - r / H] (v grows upwards).
   x = (uv[:, 0:1] * width - 0.5).astype(np.float32)
