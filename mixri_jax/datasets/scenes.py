@@ -7,10 +7,12 @@ image shows the same scene at a lower resolution.
 """
 import dataclasses
 
+import cv2
 import numpy as np
 
 from mixri_jax.datasets import objects, textures
 from mixri_jax.datasets.records import Instance, Scene
+from mixri_jax.geometry.camera import pixel_centres, pixel_rays
 from mixri_jax.geometry.rotations import axis_angle_to_matrix, make_pose, random_rotation
 from mixri_jax.mesh import Mesh
 from mixri_jax.render import Light, render_scene
@@ -29,7 +31,7 @@ class SceneConfig:
   distractors: tuple = (0, 3)
   focal: tuple = (480.0, 780.0)
   depth: tuple = (0.45, 1.4)
-  background_depth: tuple = (1.6, 3.0)
+  background_depth: tuple = (2.2, 3.5)  # far enough that a 30-degree tilt stays behind the objects
   texture_size: int = 128  # texel tiles of distractors and of the background
   light: Light | None = None
 
@@ -63,22 +65,29 @@ def _place(rng, K, config, radius, placed, depth_range, tries=20):
   return centre
 
 
-def _background(rng, K, config):
-  """A textured plane behind the objects, tilted by up to 30 degrees, wide enough to fill the view."""
-  depth = rng.uniform(*config.background_depth)
-  half = 2.0 * depth * max(config.width / K[0, 0], config.height / K[1, 1])
-  vertices = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], np.float32)
-  uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32) * rng.uniform(2, 6)  # the texture repeats
-  tile = textures.random_texture(rng, 2 * config.texture_size)
-  # Mirrored copies make any texture tile without seams.
-  tile = np.concatenate([tile, tile[::-1]], axis=0)
-  tile = np.concatenate([tile, tile[:, ::-1]], axis=1)
-  mesh = Mesh(vertices=vertices, faces=np.array([[0, 1, 2], [0, 2, 3]], np.int32), uv=uv, texture=tile,
-              name='background')
+def _background(rng, K, config, light):
+  """A textured plane behind the objects, tilted by up to 30 degrees: (rgb [H, W, 3] uint8, depth [H, W]
+  float32 metres). Drawn in closed form, not ray cast: each pixel's ray meets the plane at depth
+  (n . p0) / (n . K^-1 u~), and the texture is looked up at the hit's plane coordinates."""
+  distance = rng.uniform(*config.background_depth)
   azimuth = rng.uniform(0, 2 * np.pi)
   axis = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])  # in the image plane: the plane tilts, never spins
   R = axis_angle_to_matrix(axis * np.deg2rad(rng.uniform(0, 30)))
-  return mesh, make_pose(R, np.array([0.0, 0.0, depth]))
+  normal, origin = R[:, 2], np.array([0.0, 0.0, distance])
+  rays = pixel_rays(pixel_centres(config.height, config.width), K)
+  depth = (normal @ origin) / (rays @ normal)
+  offset = rays * depth[..., None] - origin
+  tile = textures.random_texture(rng, 2 * config.texture_size)
+  # Mirrored copies make any texture repeat without seams.
+  tile = np.concatenate([tile, tile[::-1]], axis=0)
+  tile = np.concatenate([tile, tile[:, ::-1]], axis=1)
+  pixels_per_metre = tile.shape[0] / rng.uniform(0.3, 1.5)
+  map_x = (offset @ R[:, 0] * pixels_per_metre).astype(np.float32)
+  map_y = (offset @ R[:, 1] * pixels_per_metre).astype(np.float32)
+  rgb = cv2.remap(tile, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(np.float32)
+  facing = -normal if normal[2] > 0 else normal  # the side the camera sees
+  shade = light.ambient + light.diffuse * max(0.0, float(facing @ np.asarray(light.direction)))
+  return np.clip(rgb * shade + 0.5, 0, 255).astype(np.uint8), depth.astype(np.float32)
 
 
 def _distractor(rng, config):
@@ -135,14 +144,14 @@ def render_random_scene(rng, meshes, key, config=SceneConfig()):
     R = random_rotation(rng)
     poses.append(make_pose(R, centre - R @ mesh.centre))
     scene_meshes.append(mesh)
-  background, background_pose = _background(rng, K, config)
   light = config.light or Light.random(rng)
-  render = render_scene(scene_meshes + [background], np.stack(poses + [background_pose]), K, config.height,
-                        config.width, light)
+  background, background_depth = _background(rng, K, config, light)
+  render = render_scene(scene_meshes, np.stack(poses), K, config.height, config.width, light, background=background)
   instances = []
   for index, (obj_id, pose) in enumerate(zip(chosen, poses)):
     mask = _amodal_mask(scene_meshes[index], pose, K, config)
     mask_visib = render.instance == index
     instances.append(Instance(obj_id=int(obj_id), T_m2c=pose, mask_visib=mask_visib, mask=mask,
                               visib_fract=float(mask_visib.sum() / max(mask.sum(), 1))))
-  return Scene(key=key, rgb=render.rgb, depth=render.depth, K=K, instances=instances)
+  depth = np.where(render.instance >= 0, render.depth, background_depth)
+  return Scene(key=key, rgb=render.rgb, depth=depth, K=K, instances=instances)
