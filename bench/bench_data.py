@@ -1,0 +1,95 @@
+"""The data engine's throughput: synthetic scenes, preparation, and the training loader (issue: data engine).
+
+  python bench/bench_data.py --config configs/paper.py [--images 12] [--objects 8] [--batches 20]
+
+Synthetic images: 640 x 480 (--width, --height) with five objects each (plus distractors), rendered, encoded and
+written as MegaPose-GSO shards. Preparation: reference banks (162 views at config.image_size) and samples
+(crop, FPS, correspondences) from those scenes, timed apart. Loader: batches of config.batch_size at the
+config's sizes, query augmentation on, through `Loader.iterate` (prefetch thread), after one warm-up batch.
+Each figure is wall-clock time on this machine; `cpu_` twins are the process's CPU time. The last line printed is
+one JSON object.
+"""
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from mixri_jax.datasets import loader, prepare, scenes, shards, synthetic  # noqa: E402
+
+_CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file.', lock_config=True)
+_IMAGES = flags.DEFINE_integer('images', 12, 'Synthetic images to render.')
+_OBJECTS = flags.DEFINE_integer('objects', 8, 'Objects to generate (five appear in each image).')
+_BATCHES = flags.DEFINE_integer('batches', 20, 'Timed loader batches.')
+_HEIGHT = flags.DEFINE_integer('height', 480, 'Synthetic image height.')
+_WIDTH = flags.DEFINE_integer('width', 640, 'Synthetic image width.')
+flags.mark_flags_as_required(['config'])
+
+
+def _machine():
+  """The CPU model name (lscpu's) and the core count."""
+  name = platform.processor() or 'unknown'
+  try:
+    with open('/proc/cpuinfo') as f:
+      name = next(line.split(':', 1)[1].strip() for line in f if line.startswith('model name'))
+  except (OSError, StopIteration):
+    pass
+  return f'{name}, {os.cpu_count()} cores'
+
+
+class _Timer:
+  def __enter__(self):
+    self.wall, self.cpu = time.perf_counter(), time.process_time()
+    return self
+
+  def __exit__(self, *exc):
+    self.wall, self.cpu = time.perf_counter() - self.wall, time.process_time() - self.cpu
+
+
+def main(argv):
+  del argv
+  config = _CONFIG.value
+  results = {'config': f'image_size={config.image_size}, S={config.num_refs}, '
+             f'N={config.num_points}, batch={config.batch_size}', 'machine': _machine()}
+  with tempfile.TemporaryDirectory() as tmp:
+    meshes = synthetic.generated_meshes(config.seed, synthetic.object_ids('train', _OBJECTS.value),
+                                        config.data.synthetic_texture_size)
+    scene_config = scenes.SceneConfig(height=_HEIGHT.value, width=_WIDTH.value, objects=(5, 5))
+    source = os.path.join(tmp, 'scenes')
+    with _Timer() as t:
+      synthetic.write_training_set(source, meshes, _IMAGES.value, config.seed, 'train', scene_config,
+                                   images_per_shard=max(1, _IMAGES.value // 3), progress=False)
+    results.update(synthetic_images=_IMAGES.value, synthetic_resolution=f'{_WIDTH.value}x{_HEIGHT.value}',
+                   synthetic_images_per_s=_IMAGES.value / t.wall, cpu_synthetic_images_per_s=_IMAGES.value / t.cpu)
+
+    out = os.path.join(tmp, 'prepared')
+    banks = prepare.Banks(out, prepare.open_source(source), config.image_size)
+    with _Timer() as t:
+      for obj_id in meshes:
+        banks.ensure(obj_id)
+    results.update(bank_s_per_object=t.wall / len(meshes), cpu_bank_s_per_object=t.cpu / len(meshes))
+    with _Timer() as t:
+      prepare.prepare_split(source, out, config, progress=False)
+    count = sum(c for _, c in shards.read_index(os.path.join(out, 'train')))
+    results.update(prepared_samples=count, prepared_samples_per_s=count / t.wall, cpu_prepared_samples_per_s=count / t.cpu)
+
+    data = loader.Loader(config, dataset_dir=out)
+    batches = data.iterate(0)
+    next(batches)  # warm-up: opens the shards and banks
+    with _Timer() as t:
+      for _ in range(_BATCHES.value):
+        next(batches)
+    batches.close()
+    results.update(loader_batches_per_s=_BATCHES.value / t.wall, cpu_loader_batches_per_s=_BATCHES.value / t.cpu,
+                   loader_samples_per_s=_BATCHES.value * config.batch_size / t.wall)
+  print(json.dumps(results))
+
+
+if __name__ == '__main__':
+  app.run(main)
