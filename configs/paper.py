@@ -62,6 +62,11 @@ def get_config(arg=None):
   c.data.synthetic_objects_per_image = (3, 6)
   c.data.synthetic_texture_size = 256     # pixels of each of the six texture tiles of an object
   c.data.synthetic_images_per_shard = 100
+  # Embedded novel-object BOP test set (embedded.ensure_bop_test_set; ids never used for training):
+  c.data.synthetic_test_objects = 10
+  c.data.synthetic_test_images = 50
+  c.data.synthetic_test_box_noise = 0.03  # std of detection box sides, fraction of the box (CNOS-like)
+  c.data.synthetic_test_false_positives = 0.3  # mean spurious detections per image
 
   # --- Loss (paper 3.5, SPEC 6) ---
   c.loss = ml_collections.ConfigDict()

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from mixri_jax import mesh as mesh_lib
-from mixri_jax.datasets import bop, bop_synthetic, cnos, objects, scenes, synthetic
+from mixri_jax.config import load_config
+from mixri_jax.datasets import bop, bop_synthetic, cnos, embedded, objects, scenes, synthetic
 
 
 @pytest.fixture(scope='module')
@@ -77,3 +78,15 @@ def test_user_meshes_in_both_layouts(tmp_path):
     assert sorted(meshes) == [synthetic.TEST_START, synthetic.TEST_START + 1]
   with pytest.raises(FileNotFoundError, match=str(tmp_path / 'missing')):
     synthetic.user_meshes(str(tmp_path / 'missing'), 'train')
+
+
+def test_embedded_test_set_is_made_once(tmp_path, monkeypatch):
+  config = load_config('configs/tiny.py', {'data.synthetic_dir': str(tmp_path)})
+  root, detections = embedded.ensure_bop_test_set(config, progress=False)
+  assert os.path.exists(detections) and bop.scene_ids(root, 'test') == [0]
+  assert min(bop.read_models_info(bop.models_info_path(root))) >= synthetic.TEST_START
+
+  def fail(*args, **kwargs):
+    raise AssertionError('made again')
+  monkeypatch.setattr(embedded.bop_synthetic, 'write_bop_test_set', fail)
+  assert embedded.ensure_bop_test_set(config, progress=False) == (root, detections)

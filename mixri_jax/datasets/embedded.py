@@ -2,14 +2,15 @@
 
   SYNTHETIC/scenes-{scene name}/{train,val}/   MegaPose-GSO layout (synthetic.write_training_set)
   SYNTHETIC/prepared-{scene name}-{sizes}/     banks/, train/, val/ (prepare.prepare_split)
+  SYNTHETIC/bop-{test set name}/               a BOP test set of novel objects + CNOS detections
 
 SYNTHETIC is config.data.synthetic_dir, by default data/synthetic/ in the repository (git-ignored). Folder names
-spell every setting that changes the content, so configs that agree share the work, and an interrupted
-generation or preparation resumes where it stopped.
+spell every setting that changes the content, so configs that agree share the work. An interrupted training-set
+generation or preparation resumes where it stopped; an interrupted test set is made again.
 """
 import os
 
-from mixri_jax.datasets import prepare, scenes, synthetic
+from mixri_jax.datasets import bop_synthetic, prepare, scenes, synthetic
 
 REPOSITORY = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -63,3 +64,21 @@ def ensure_synthetic(config, progress=True):
     if not os.path.exists(os.path.join(out, split, 'index.json')):
       prepare.prepare_split(ensure_scenes(config, split, progress), out, config, split, progress=progress)
   return out
+
+
+def ensure_bop_test_set(config, progress=True):
+  """The embedded novel-object BOP test set of `config` (objects from the test id range), made on first use.
+  Returns (dataset folder, CNOS detections file)."""
+  d = config.data
+  name = (f'bop-o{d.synthetic_test_objects}-i{d.synthetic_test_images}-{d.synthetic_width}x{d.synthetic_height}'
+          f'-t{d.synthetic_texture_size}-b{d.synthetic_test_box_noise:g}-f{d.synthetic_test_false_positives:g}'
+          f'-seed{config.seed}')
+  out = os.path.join(synthetic_root(config), name)
+  detections = os.path.join(out, bop_synthetic.DETECTIONS_FILE)
+  if not os.path.exists(detections):  # written last
+    meshes = synthetic.generated_meshes(config.seed, synthetic.object_ids('test', d.synthetic_test_objects),
+                                        d.synthetic_texture_size, progress=progress)
+    bop_synthetic.write_bop_test_set(out, meshes, d.synthetic_test_images, config.seed, scene_config(config),
+                                     box_noise=d.synthetic_test_box_noise,
+                                     false_positives=d.synthetic_test_false_positives, progress=progress)
+  return out, detections
