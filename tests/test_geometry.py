@@ -82,6 +82,8 @@ def test_nearest_masks_stay_binary():
   mask[10:30, 5:40] = 1
   crop = camera.warp_crop(mask, camera.crop_map((5, 10, 35, 20), 1.2, 37), 37, nearest=True)
   assert set(np.unique(crop)) <= {0, 1} and crop.sum() > 0
+  np.testing.assert_array_equal(camera.warp_crop(mask.astype(bool), camera.crop_map((5, 10, 35, 20), 1.2, 37), 37),
+                                crop.astype(bool))
 
 
 def test_pose_inverse_compose_transform():

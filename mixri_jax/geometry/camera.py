@@ -83,11 +83,13 @@ def crop_intrinsics(K: np.ndarray, M: np.ndarray) -> np.ndarray:
 def warp_crop(image: np.ndarray, M: np.ndarray, size: int, nearest: bool = False) -> np.ndarray:
   """Resamples `image` into the size x size crop of map M; pixels from outside the image are 0.
 
-  image: [H, W] or [H, W, C] (any dtype cv2 warps: uint8, float32, bool is not); M: [3, 3] from `crop_map`.
-  nearest: True for masks, depth and instance maps, whose values must not be blended. cv2.warpAffine samples
-  the source at M^-1 u with pixel centres on integers, which is this module's convention.
-  Returns [size, size] or [size, size, C], the dtype of `image`.
+  image: [H, W] or [H, W, C] of a dtype cv2 warps (uint8, uint16, int32, float32, ...) or bool;
+  M: [3, 3] from `crop_map`. nearest: True for masks, depth and instance maps, whose values must not be
+  blended (bool images are always warped so). cv2.warpAffine samples the source at M^-1 u with pixel centres
+  on integers, which is this module's convention. Returns [size, size] or [size, size, C], the dtype of `image`.
   """
+  if image.dtype == bool:
+    return warp_crop(image.astype(np.uint8), M, size, nearest=True).astype(bool)
   flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
   return cv2.warpAffine(image, M[:2].astype(np.float64), (size, size), flags=flags,
                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)

@@ -104,8 +104,7 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
     # Turn each normal towards the camera: n . ray must be negative.
     flip = np.einsum('ij,ij->i', normals, np.take(rays, pixels, axis=0)) > 0
     normals[flip] *= -1
-    barycentric = np.stack([b1[pixels], b2[pixels]], axis=-1)
-    rgb[pixels] = lambert(albedo(mesh, faces, barycentric), normals, light)
+    rgb[pixels] = lambert(albedo(mesh, faces, b1[pixels], b2[pixels]), normals, light)
   depth[instance < 0] = 0
   depth = depth.astype(np.float32)
   return Render(rgb=rgb.reshape(height, width, 3), depth=depth.reshape(height, width),

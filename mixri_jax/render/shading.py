@@ -32,11 +32,14 @@ class Light:
 
 @dataclasses.dataclass(frozen=True)
 class FaceAttributes:
-  """What shading reads per face, gathered once per mesh: normals [F, 3] float32 (unit, object frame; zero for
-  degenerate faces) and the colour source at the three corners, uv [F, 3, 2] float32 or colours [F, 3, 3]."""
+  """What shading reads per face, gathered once per mesh. normals: [F, 3] float32, unit, object frame (zero
+  for degenerate faces). The colour source (uv [.., 2] for a texture, else rgb [.., 3], float32) at corner 0
+  and its changes towards corners 1 and 2, so that the value at barycentric (b1, b2) is
+  corner0 + b1 edge1 + b2 edge2: corner0, edge1, edge2: [F, C] each."""
   normals: np.ndarray
-  uv: np.ndarray | None
-  colors: np.ndarray | None
+  corner0: np.ndarray
+  edge1: np.ndarray
+  edge2: np.ndarray
 
 
 _face_attributes = weakref.WeakKeyDictionary()
@@ -51,37 +54,37 @@ def face_attributes(mesh: Mesh) -> FaceAttributes:
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     normals = (normals / np.where(length > 0, length, 1)).astype(np.float32)
     if mesh.face_colors is not None:
-      colors = np.repeat(mesh.face_colors[:, None].astype(np.float32), 3, axis=1)
+      values = np.repeat(mesh.face_colors[:, None], 3, axis=1)
     elif mesh.vertex_colors is not None:
-      colors = mesh.vertex_colors[mesh.faces].astype(np.float32)
+      values = mesh.vertex_colors[mesh.faces]
     else:
-      colors = None
-    uv = None if mesh.uv is None else mesh.uv[mesh.faces].astype(np.float32)
-    attributes = _face_attributes[mesh] = FaceAttributes(normals=normals, uv=uv, colors=colors)
+      values = mesh.uv[mesh.faces]
+    values = values.astype(np.float32)
+    attributes = _face_attributes[mesh] = FaceAttributes(
+        normals=normals, corner0=np.ascontiguousarray(values[:, 0]), edge1=values[:, 1] - values[:, 0],
+        edge2=values[:, 2] - values[:, 0])
   return attributes
 
 
-def _interpolate(corner_values: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
-  """corner_values [N, 3, C] at barycentric [N, 2] = (b1, b2) -> [N, C]."""
-  b1, b2 = barycentric[:, 0:1].astype(np.float32), barycentric[:, 1:2].astype(np.float32)
-  return corner_values[:, 0] + b1 * (corner_values[:, 1] - corner_values[:, 0]) + \
-      b2 * (corner_values[:, 2] - corner_values[:, 0])
-
-
-def albedo(mesh: Mesh, face: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
-  """Surface colour of `mesh` at hits: face [N] indices, barycentric [N, 2] (b1, b2). Returns [N, 3] float32 0-255.
+def albedo(mesh: Mesh, face: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
+  """Surface colour of `mesh` at hits: face [N] indices, barycentric coordinates b1, b2 [N] (weights of
+  corners 1 and 2). Returns [N, 3] float32, 0-255.
 
   Textures are sampled bilinearly with the project's pixel convention (cv2.remap: texel centres on integers,
   weights in steps of 1/32 texel) and texture coordinates wrap (repeat).
   """
   attributes = face_attributes(mesh)
-  if attributes.colors is not None:
-    return _interpolate(np.take(attributes.colors, face, axis=0), barycentric)
-  uv = _interpolate(np.take(attributes.uv, face, axis=0), barycentric) % 1.0
+  # np.take: row gathers with it are several times faster than fancy indexing.
+  values = np.take(attributes.corner0, face, axis=0) + \
+      b1[:, None].astype(np.float32) * np.take(attributes.edge1, face, axis=0) + \
+      b2[:, None].astype(np.float32) * np.take(attributes.edge2, face, axis=0)
+  if mesh.texture is None:
+    return values
+  uv = values % 1.0
   height, width = mesh.texture.shape[:2]
   # Texel (r, c) covers uv [c, c + 1] / W x [1 - (r + 1) / H, 1 - r / H] (v grows upwards).
-  x = (uv[:, 0:1] * width - 0.5).astype(np.float32)
-  y = ((1 - uv[:, 1:2]) * height - 0.5).astype(np.float32)
+  x = np.ascontiguousarray(uv[:, 0:1] * width - 0.5)
+  y = np.ascontiguousarray((1 - uv[:, 1:2]) * height - 0.5)
   sampled = cv2.remap(mesh.texture, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
   return sampled.reshape(-1, 3).astype(np.float32)
 
