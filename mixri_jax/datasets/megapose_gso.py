@@ -173,7 +173,10 @@ class MegaPoseGSO:
       raise FormatError(f'{os.path.join(self.web_dir, "key_to_shard.json")}: expected {{key: shard index}}')
     self.key_to_shard = {key: int(index) for key, index in key_to_shard.items()}
     self.shards = sorted(set(self.key_to_shard.values()))
-    models_path = os.path.join(root, 'gso_models.json')
+    # BOP hosts gso_models.json beside train_pbr_web/: accept either folder as ROOT.
+    models_path = _first_existing([os.path.join(root, 'gso_models.json'),
+                                   os.path.join(os.path.dirname(os.path.abspath(root)), 'gso_models.json')])
+    self._models_path = models_path
     self.objects = {int(require(row, 'obj_id', models_path)): str(require(row, 'gso_id', models_path))
                     for row in load_json(models_path)}
     self.models_dir = models_dir or _first_existing([
@@ -212,7 +215,7 @@ class MegaPoseGSO:
 
   def mesh_path(self, obj_id):
     if obj_id not in self.objects:
-      raise FormatError(f'{os.path.join(self.root, "gso_models.json")}: no object {obj_id}')
+      raise FormatError(f'{self._models_path}: no object {obj_id}')
     return os.path.join(self.models_dir, self.objects[obj_id], 'meshes', 'model.obj')
 
   def load_mesh(self, obj_id):
