@@ -20,6 +20,7 @@ class Mesh:
   uv: [V, 2] float32 texture coordinates (OBJ convention: v = 0 at the texture's bottom row) with
   texture: [Ht, Wt, 3] uint8; or vertex_colors: [V, 3] uint8; or face_colors: [F, 3] uint8.
   name: where it came from, for messages.
+  Treat it as immutable: the renderer caches its BVH and per-face attributes, and the bounds are cached too.
   """
   vertices: np.ndarray
   faces: np.ndarray
@@ -30,11 +31,16 @@ class Mesh:
   name: str = ''
 
   def __post_init__(self):
+    label = self.name or 'mesh'
     if len(self.vertices) == 0 or len(self.faces) == 0:
-      raise ValueError(f'{self.name or "mesh"}: empty mesh ({len(self.vertices)} vertices, {len(self.faces)} faces)')
+      raise ValueError(f'{label}: empty mesh ({len(self.vertices)} vertices, {len(self.faces)} faces)')
+    # An index past the vertices would make embree read out of bounds rather than raise.
+    if np.ndim(self.faces) != 2 or np.shape(self.faces)[1] != 3 or np.min(self.faces) < 0 or \
+        np.max(self.faces) >= len(self.vertices):
+      raise ValueError(f'{label}: faces must be [F, 3] indices into the {len(self.vertices)} vertices')
     sources = [self.texture is not None, self.vertex_colors is not None, self.face_colors is not None]
     if sum(sources) != 1 or (self.texture is not None) != (self.uv is not None):
-      raise ValueError(f'{self.name or "mesh"}: needs exactly one colour source (uv + texture, vertex or face colours)')
+      raise ValueError(f'{label}: needs exactly one colour source (uv + texture, vertex or face colours)')
 
   @functools.cached_property
   def bounds(self) -> np.ndarray:
@@ -62,7 +68,6 @@ class Mesh:
     vertices = (np.asarray(mesh.vertices, dtype=np.float64) * scale).astype(np.float32)
     faces = np.asarray(mesh.faces, dtype=np.int32)
     visual = mesh.visual
-    colours = {}
     image = _texture_image(visual)
     if image is not None:
       colours = dict(uv=np.asarray(visual.uv, dtype=np.float32), texture=image)
