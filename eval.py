@@ -1,0 +1,44 @@
+"""Evaluates MixRI on a BOP dataset and scores the result (SPEC 7, 10):
+
+  python eval.py --config configs/NAME.py --workdir TRAIN_DIR --dataset_dir BOP_DATASET_DIR \
+    --detections gt|FILE.json --output RESULTS.csv [--split test] [--num_refs 12] [--vis DIR] [--config.f=v]
+
+RESULTS.csv must be named METHOD_DATASET-SPLIT.csv (BOP's convention, no '_' in METHOD). The method and the
+references come from the config's eval section ('network' | 'oracle' | 'retrieval'; 'fps' | 'retrieval').
+Prints the AR table and, as its last line, one JSON object with the scores.
+"""
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+from mixri_jax.evaluate.run import evaluate, format_scores
+
+_CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string('workdir', None, 'Training directory whose newest checkpoint is evaluated.')
+_DATASET_DIR = flags.DEFINE_string('dataset_dir', None, 'BOP dataset folder (models/, test/, camera.json).')
+_DETECTIONS = flags.DEFINE_string('detections', 'gt', "'gt' (ground-truth visible boxes) or a CNOS-format JSON.")
+_OUTPUT = flags.DEFINE_string('output', None, 'BOP19 results CSV to write, named METHOD_DATASET-SPLIT.csv.')
+_SPLIT = flags.DEFINE_string('split', 'test', 'Split folder of the dataset.')
+_NUM_REFS = flags.DEFINE_integer('num_refs', None, 'S at test time (default: config.eval.num_refs).')
+_VIS = flags.DEFINE_string('vis', None, 'Folder for pictures of config.eval.vis_count sampled detections.')
+flags.mark_flags_as_required(['config', 'workdir', 'dataset_dir', 'output'])
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+  config = _CONFIG.value
+  if _NUM_REFS.value is not None:
+    config.eval.num_refs = _NUM_REFS.value
+  try:
+    scores = evaluate(config, _WORKDIR.value, _DATASET_DIR.value, _DETECTIONS.value, _OUTPUT.value,
+                      split=_SPLIT.value, vis_dir=_VIS.value)
+  except (FileNotFoundError, ValueError) as error:  # bad input: one line that names the file
+    sys.exit(f'eval.py: {error}')
+  print(format_scores(scores))
+
+
+if __name__ == '__main__':
+  app.run(main)

@@ -1,0 +1,116 @@
+"""The three ways eval.py turns the crops of one image into poses (config.eval.method):
+
+- 'network': MixRI predicts u_{0,k} and O_{0,k} from the query and the references, then PnP (SPEC 7);
+- 'oracle': the ground-truth u_{0,k}, O_{0,k} (optionally with pixel noise) go into the same PnP: the upper
+  bound of the pipeline for these references and points;
+- 'retrieval': the baseline of issue 7, the pose of the most similar bank view (evaluate/baseline.py).
+References are config.eval.references: 'fps' (MixRI, fixed per object) or 'retrieval' (MixRI+, per query).
+"""
+import dataclasses
+
+import ml_collections
+import numpy as np
+
+from mixri_jax.evaluate import baseline, descriptors
+from mixri_jax.evaluate.onboarding import reference_crop, retrieved_references
+from mixri_jax.evaluate.poses import estimate_pose
+from mixri_jax.evaluate.references import References
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+  """The outcome of one detection. T_m2c: [4, 4] metres or None (no pose); score: for the CSV;
+  references: the references used (None for the baseline); uv [N, 2], occ_prob [N]: the matches PnP saw."""
+  T_m2c: np.ndarray | None
+  score: float
+  references: References | None = None
+  uv: np.ndarray | None = None
+  occ_prob: np.ndarray | None = None
+
+
+def num_references(config: ml_collections.ConfigDict) -> int:
+  """S of the network's input: eval.num_refs with FPS, 1 + retrieval_neighbours with MixRI+ retrieval."""
+  if config.eval.references == 'retrieval':
+    return 1 + config.eval.retrieval_neighbours
+  return config.eval.num_refs
+
+
+def warm_up(network, count: int, config: ml_collections.ConfigDict) -> None:
+  """Compiles every batch size that `count` detections will use, so that no image's time includes it."""
+  if network is None or count == 0:
+    return
+  size, num_refs, num_points = config.image_size, num_references(config), config.num_points
+  crops = np.zeros((1, size, size, 3), np.uint8)
+  network.encode.prepare(count, crops)
+  if config.eval.method == 'network':
+    network.predict.prepare(count, crops, np.zeros((1, num_refs, size, size, 3), np.uint8),
+                            np.zeros((1, num_refs, num_points, 2), np.float32),
+                            np.zeros((1, num_refs, num_points), np.float32))
+
+
+def select_references(network, objects: dict, detections, crops, config) -> list[References]:
+  """The references of each detection: its object's FPS set, or (MixRI+) the views around the bank view
+  retrieved by global descriptor from the query crop."""
+  if config.eval.references == 'fps':
+    return [objects[d.obj_id].fps for d in detections]
+  query = descriptors.global_descriptors(network.encode(np.stack([crop.rgb for crop in crops])))
+  chosen = []
+  for d, descriptor in zip(detections, query):
+    obj = objects[d.obj_id]
+    anchor = int(descriptors.retrieve(descriptor[None], obj.descriptors)[0])
+    chosen.append(retrieved_references(obj, anchor, config))
+  return chosen
+
+
+def _solve_all(references, uvs, occ_probs, detections, crops, config, seeds):
+  estimates = []
+  for refs, uv, occ_prob, d, crop, seed in zip(references, uvs, occ_probs, detections, crops, seeds):
+    solved = estimate_pose(refs.points, uv, occ_prob, crop.K_crop, d.score, config.eval, seed)
+    T, score = solved if solved is not None else (None, 0.0)
+    estimates.append(Estimate(T, score, refs, uv, occ_prob))
+  return estimates
+
+
+def network_estimates(network, objects: dict, detections, crops, config, seeds) -> list[Estimate]:
+  """MixRI: one padded batch over the image's detections, then PnP per detection."""
+  references = select_references(network, objects, detections, crops, config)
+  outputs = network.predict(np.stack([crop.rgb for crop in crops]), np.stack([r.rgb for r in references]),
+                            np.stack([r.uv for r in references]), np.stack([r.occ for r in references]))
+  return _solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds)
+
+
+def oracle_estimates(network, objects: dict, detections, crops, truth, config, seeds) -> list[Estimate]:
+  """The oracle: truth(i, points) gives (u0 [N, 2], O0 [N]) of detection i for its references' points [N, 3],
+  or None where the detection shows no ground-truth instance (a false positive gets no pose)."""
+  references = select_references(network, objects, detections, crops, config)
+  estimates = []
+  for i, (refs, d, crop, seed) in enumerate(zip(references, detections, crops, seeds)):
+    matches = truth(i, refs.points)
+    if matches is None:
+      estimates.append(Estimate(None, 0.0, refs))
+    else:
+      estimates += _solve_all([refs], [matches[0]], [matches[1]], [d], [crop], config, [seed])
+  return estimates
+
+
+def retrieval_estimates(network, objects: dict, detections, crops, config) -> list[Estimate]:
+  """The baseline: the most similar bank view by global descriptor, the in-plane angle that best aligns its
+  feature map with the query's, and the translation from the box (evaluate/baseline.py).
+  Score: detection score x descriptor similarity (clipped at 0)."""
+  query_maps = network.encode(np.stack([crop.rgb for crop in crops]))
+  query = descriptors.global_descriptors(query_maps)
+  anchors, similarities, view_crops = [], [], []
+  for d, descriptor in zip(detections, query):
+    obj = objects[d.obj_id]
+    anchor = int(descriptors.retrieve(descriptor[None], obj.descriptors)[0])
+    anchors.append(anchor)
+    similarities.append(float(descriptor @ obj.descriptors[anchor]))
+    view_crops.append(reference_crop(obj.bank, anchor, config))
+  view_maps = network.encode(np.stack([view.rgb for view in view_crops]))
+  estimates = []
+  for i, d in enumerate(detections):
+    angle, _ = descriptors.inplane_angle(query_maps[i], view_maps[i], config.eval.inplane_steps)
+    T_view = np.asarray(objects[d.obj_id].bank.T_m2c[anchors[i]], np.float64)
+    T = baseline.pose_from_reference(T_view, view_crops[i].K_crop, crops[i].K_crop, angle, config.image_size)
+    estimates.append(Estimate(T, d.score * max(similarities[i], 0.0)))
+  return estimates

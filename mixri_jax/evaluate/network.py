@@ -1,0 +1,75 @@
+"""The network at test time: MixRI's parameters from the trainer's newest checkpoint (or a random
+initialisation where explicitly allowed), and its forward pass and encoder as padded jitted batches.
+"""
+import os
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+from absl import logging
+
+from mixri_jax.evaluate.batching import PaddedJit
+from mixri_jax.model import MixRI
+from mixri_jax.train.state import model_inputs
+
+
+def init_params(model: MixRI, config: ml_collections.ConfigDict):
+  """Random parameters of `model`, seeded by config.seed (tests and benchmarks)."""
+  return jax.jit(model.init)({'params': jax.random.PRNGKey(config.seed)}, *model_inputs(config))['params']
+
+
+def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str):
+  """The params of the newest checkpoint in WORKDIR/checkpoints, and its step.
+
+  Only the params are read (partial restore), so the evaluation config must match the training config's model
+  section, not its optimiser. The directory is opened read-only: an evaluation running beside the training
+  never removes the trainer's in-progress saves. With no checkpoint: a random initialisation (step -1) when
+  config.eval.random_init is set, else FileNotFoundError naming the directory.
+  """
+  directory = os.path.join(os.path.abspath(workdir), 'checkpoints')
+  steps = []
+  if os.path.isdir(directory):
+    manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True),
+                                    item_names=('state', 'data'))
+    steps = manager.all_steps()
+  if not steps:
+    if config.eval.random_init:
+      logging.warning('%s: no checkpoint; evaluating a randomly initialised network (eval.random_init)', directory)
+      return init_params(model, config), -1
+    raise FileNotFoundError(f'{directory}: no checkpoint to evaluate (train first, or set '
+                            '--config.eval.random_init=True to evaluate an untrained network)')
+  step = max(steps)
+  abstract = jax.eval_shape(lambda: init_params(model, config))
+  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+      item={'params': abstract}, partial_restore=True)))
+  logging.info('restored the params of step %d from %s', step, directory)
+  return restored.state['params'], step
+
+
+class Network:
+  """MixRI's forward pass and encoder over any number of samples, padded to config.eval.batch_sizes.
+
+  predict(query [B, R, R, 3] uint8, refs [B, S, R, R, 3] uint8, ref_uv [B, S, N, 2], ref_occ [B, S, N])
+    -> {'uv': [B, N, 2] crop pixels, 'occ_prob': [B, N] sigmoid(occ_logit)} numpy;
+  encode(images [B, R, R, 3] uint8) -> [B, R/8, R/8, D] float32 invariant features, numpy.
+  """
+
+  def __init__(self, config: ml_collections.ConfigDict, params):
+    model = MixRI(config.model)
+
+    def forward(params, query, refs, ref_uv, ref_occ):
+      outputs = model.apply({'params': params}, query, refs, ref_uv, ref_occ)
+      return {'uv': outputs['uv'], 'occ_prob': jax.nn.sigmoid(outputs['occ_logit'])}
+
+    def encode(params, images):
+      return model.apply({'params': params}, images, method=MixRI.encode)
+
+    self.predict = PaddedJit(forward, params, config.eval.batch_sizes)
+    self.encode = PaddedJit(encode, params, config.eval.batch_sizes)
+
+
+def load_network(config: ml_collections.ConfigDict, workdir: str) -> tuple[Network, int]:
+  """The evaluated network and the checkpoint step it comes from (-1: random initialisation)."""
+  params, step = restore_params(MixRI(config.model), config, workdir)
+  return Network(config, params), step
+

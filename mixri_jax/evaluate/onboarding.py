@@ -1,0 +1,76 @@
+"""Onboarding a novel object at test time: its CAD model, its 162-view bank (cached on disk), and what each
+method needs from it, computed once per object.
+
+- MixRI ('fps'): S views by FPS from a seeded random start, and their correspondences (SPEC 2, 3).
+- MixRI+ ('retrieval') and the retrieval baseline: a global descriptor of every bank view, computed on the
+  view's own SPEC-4 crop (the square around its mask box), so that views and queries are framed alike.
+"""
+import dataclasses
+
+import ml_collections
+import numpy as np
+
+from mixri_jax import mesh as mesh_lib
+from mixri_jax import refs
+from mixri_jax.datasets import bop, cnos
+from mixri_jax.evaluate import descriptors, references
+from mixri_jax.evaluate.crops import QueryCrop, crop_query
+
+
+@dataclasses.dataclass
+class OnboardedObject:
+  """One object ready for inference.
+
+  mesh: the CAD model (metres); bank: its RefBank (V = 162 views); fps: the MixRI references or None;
+  descriptors: [V, D] unit global descriptors of the bank views or None; retrieved: MixRI+ references by
+  retrieved view, filled on first use.
+  """
+  obj_id: int
+  mesh: mesh_lib.Mesh
+  bank: refs.RefBank
+  fps: references.References | None = None
+  descriptors: np.ndarray | None = None
+  retrieved: dict = dataclasses.field(default_factory=dict)
+
+
+def object_rng(seed: int, obj_id: int, anchor: int = -1) -> np.random.Generator:
+  """The generator of an object's reference choices: the same views and points on every run with this seed."""
+  return np.random.default_rng([seed, obj_id, anchor + 1])
+
+
+def reference_crop(bank: refs.RefBank, view: int, config: ml_collections.ConfigDict) -> QueryCrop:
+  """Bank view `view` cropped as a query would be, around its mask box (SPEC 4)."""
+  box = cnos.bbox_of_mask(bank.mask[view])
+  return crop_query(bank.rgb[view], np.asarray(bank.K[view], np.float64), box, bank.mask[view],
+                    config.image_size, config.data.crop_scale, mask_background=True)
+
+
+def onboard(obj_id: int, dataset_dir: str, config: ml_collections.ConfigDict, network=None) -> OnboardedObject:
+  """Loads DATASET_DIR/models/obj_{id:06d}.ply, loads or renders its bank, and prepares config.eval's method.
+
+  network: an evaluate.network.Network, needed for the descriptors of 'retrieval' references or method.
+  """
+  c = config.eval
+  mesh = mesh_lib.load_mesh(bop.model_path(dataset_dir, obj_id), scale=bop.MM)
+  path = references.bank_path(c.bank_cache, dataset_dir, obj_id, config.image_size)
+  bank = references.load_or_build_bank(mesh, path, config.image_size)
+  obj = OnboardedObject(obj_id, mesh, bank)
+  if c.references == 'fps' and c.method in ('network', 'oracle'):
+    rng = object_rng(config.seed, obj_id)
+    views = references.fps_views(bank, c.num_refs, rng)
+    obj.fps = references.correspond_views(bank, views, config.num_points, rng, config.data.occlusion_tau,
+                                          config.data.erode_iterations)
+  if c.references == 'retrieval' or c.method == 'retrieval':
+    crops = np.stack([reference_crop(bank, v, config).rgb for v in range(len(bank))])
+    obj.descriptors = descriptors.global_descriptors(network.encode(crops))
+  return obj
+
+
+def retrieved_references(obj: OnboardedObject, anchor: int, config: ml_collections.ConfigDict):
+  """MixRI+: the references around retrieved bank view `anchor` and their correspondences (cached)."""
+  if anchor not in obj.retrieved:
+    views = references.neighbour_views(obj.bank, anchor, config.eval.retrieval_neighbours)
+    obj.retrieved[anchor] = references.correspond_views(
+        obj.bank, views, config.num_points, object_rng(config.seed, obj.obj_id, anchor),
+        config.data.occlusion_tau, config.data.erode_iterations)
+  return obj.retrieved[anchor]

@@ -1,0 +1,79 @@
+"""Per-object reference set-up at test time (SPEC 2, 3): the 162-view bank cached on disk, the S views, and
+their correspondences (p_k, u_{i,k}, O_{i,k}), computed once per object (MixRI) or once per retrieved view
+(MixRI+).
+"""
+import dataclasses
+import os
+
+import numpy as np
+from absl import logging
+
+from mixri_jax import correspond, refs
+from mixri_jax.geometry.rotations import out_of_plane_distance
+from mixri_jax.mesh import Mesh
+
+
+@dataclasses.dataclass(frozen=True)
+class References:
+  """The S references of one object and their correspondences.
+
+  views: [S] int64 bank indices; rgb: [S, R, R, 3] uint8 (I_1..I_S); uv: [S, N, 2] float32 reference pixels;
+  occ: [S, N] float32 (1 = occluded); points: [N, 3] float32 p_k, object frame, metres.
+  """
+  views: np.ndarray
+  rgb: np.ndarray
+  uv: np.ndarray
+  occ: np.ndarray
+  points: np.ndarray
+
+
+def bank_path(cache_dir: str, dataset_dir: str, obj_id: int, size: int) -> str:
+  """Where an object's bank is cached: <cache_dir or DATASET_DIR/mixri_banks>/obj_{id:06d}_{size}px.npz.
+
+  A shared cache_dir gets one sub-folder per dataset, so equal object ids of two datasets never collide.
+  """
+  if cache_dir:
+    folder = os.path.join(cache_dir, os.path.basename(os.path.normpath(dataset_dir)))
+  else:
+    folder = os.path.join(dataset_dir, 'mixri_banks')
+  return os.path.join(folder, f'obj_{obj_id:06d}_{size}px.npz')
+
+
+def load_or_build_bank(mesh: Mesh, path: str, size: int) -> refs.RefBank:
+  """The object's 162-view bank from `path`, rendering and saving it there first if it does not exist."""
+  if os.path.exists(path):
+    return refs.RefBank.load(path)
+  logging.info('rendering the reference bank of %s into %s', mesh.name, path)
+  bank = refs.render_bank(mesh, size=size)
+  bank.save(path)
+  return bank
+
+
+def correspond_views(bank: refs.RefBank, views: np.ndarray, num_points: int, rng: np.random.Generator,
+                     tau: float, erode_iterations: int) -> References:
+  """The references `views` ([S] bank indices) with N = num_points correspondences sampled on them (SPEC 3).
+
+  tau: occlusion threshold in metres; erode_iterations: of the mask erosion before sampling.
+  """
+  chosen = bank.take(views)
+  points, uv, occ = correspond.reference_correspondences(chosen.depth, chosen.mask, chosen.K, chosen.T_m2c,
+                                                         num_points, rng, tau, erode_iterations)
+  return References(views=np.asarray(views, np.int64), rgb=chosen.rgb, uv=uv, occ=occ, points=points)
+
+
+def fps_views(bank: refs.RefBank, num_refs: int, rng: np.random.Generator) -> np.ndarray:
+  """MixRI: S views by farthest point sampling on the out-of-plane distance from a random (seeded) start."""
+  if num_refs > len(bank):
+    raise ValueError(f'num_refs={num_refs}: the bank has only {len(bank)} views')
+  return refs.select_views(bank.T_m2c, num_refs, rng)
+
+
+def neighbour_views(bank: refs.RefBank, anchor: int, neighbours: int) -> np.ndarray:
+  """MixRI+: the retrieved view `anchor` and the `neighbours` views closest to it in out-of-plane distance.
+
+  Returns [1 + neighbours] int64 bank indices, the anchor first.
+  """
+  R = np.asarray(bank.T_m2c, np.float64)[:, :3, :3]
+  distance = out_of_plane_distance(R[anchor][None], R)
+  distance[anchor] = -1.0  # the anchor itself comes first even where another view ties at distance 0
+  return np.argsort(distance, kind='stable')[:1 + neighbours].astype(np.int64)

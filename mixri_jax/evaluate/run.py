@@ -1,0 +1,181 @@
+"""`evaluate(config, workdir, dataset_dir, detections, output)`: BOP inference and scoring (SPEC 4, 7, 10).
+
+Per object (onboarding, not timed): model, bank, references. Per image: crops of its detections, the method
+(evaluate/methods.py) over all of them in padded jitted batches, PnP; the image's wall time from its first crop
+to its last pose goes on each of its CSV lines (compilation and file reading excluded; detection time excluded,
+as in the paper's speed figures). A detection without a pose is logged and counted, never fatal. The CSV is
+then scored with the built-in BOP19 scorer.
+"""
+import collections
+import json
+import os
+import time
+
+import ml_collections
+import numpy as np
+from absl import logging
+from tqdm import tqdm
+
+from mixri_jax import vis
+from mixri_jax.bop import csv_io
+from mixri_jax.bop.score import score_results
+from mixri_jax.datasets import bop
+from mixri_jax.evaluate import detections as detections_lib
+from mixri_jax.evaluate import methods, oracle
+from mixri_jax.evaluate.crops import crop_query
+from mixri_jax.evaluate.network import load_network
+from mixri_jax.evaluate.onboarding import onboard
+
+METHODS = ('network', 'oracle', 'retrieval')
+REFERENCES = ('fps', 'retrieval')
+
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Raises ValueError for an evaluation config that cannot run, before any work is done."""
+  c = config.eval
+  if c.method not in METHODS:
+    raise ValueError(f'eval.method: {c.method!r} is not one of {METHODS}')
+  if c.references not in REFERENCES:
+    raise ValueError(f'eval.references: {c.references!r} is not one of {REFERENCES}')
+  if c.references == 'retrieval' and c.num_refs != 1 + c.retrieval_neighbours:
+    raise ValueError(f"eval.references='retrieval' gives 1 + eval.retrieval_neighbours = "
+                     f'{1 + c.retrieval_neighbours} references, but eval.num_refs is {c.num_refs}')
+  if c.score not in ('det_x_inliers', 'det'):
+    raise ValueError(f"eval.score: {c.score!r} is not one of 'det_x_inliers', 'det'")
+
+
+class _Scene:
+  """The ground truth and cameras of one scene, read once."""
+
+  def __init__(self, dataset_dir, split, scene_id):
+    self.path = bop.scene_dir(dataset_dir, split, scene_id)
+    self.camera = bop.read_scene_camera(os.path.join(self.path, 'scene_camera.json'))
+    gt_path = os.path.join(self.path, 'scene_gt.json')
+    self.gt = bop.read_scene_gt(gt_path) if os.path.exists(gt_path) else {}
+    info_path = os.path.join(self.path, 'scene_gt_info.json')
+    self.gt_info = bop.read_scene_gt_info(info_path) if os.path.exists(info_path) else {}
+
+  def gt_pose(self, detection, min_iou):
+    """The T_m2c of the gt instance the detection shows, or None."""
+    gts = self.gt.get(detection.im_id, [])
+    boxes = [info['bbox_visib'] for info in self.gt_info.get(detection.im_id, [])]
+    gt_id = detections_lib.match_gt(detection, gts, boxes, min_iou) if gts else None
+    return None if gt_id is None else gts[gt_id].T_m2c
+
+  def depth(self, im_id):
+    """The image's depth [H, W] metres, or None where the dataset has none."""
+    path = bop.depth_path(self.path, im_id)
+    return bop.read_depth(path, self.camera[im_id].depth_scale) if os.path.exists(path) else None
+
+
+def format_scores(scores: dict) -> str:
+  """The AR table and the counts, then the whole dict as one JSON line (the last line)."""
+  lines = [f'{key:8s} {"absent (no depth images)" if scores[key] is None else format(scores[key], ".4f")}'
+           for key in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD')]
+  lines.append(f'detections {scores["num_detections"]} (without a pose: {scores["num_failed"]}), images '
+               f'{scores["num_images"]}, {scores["seconds_per_image"]:.3f} s per image')
+  return '\n'.join(lines + [json.dumps(scores)])
+
+
+def _draw(path, obj, image, K, crop, estimate, T_gt, depth, detection, config):
+  refs = estimate.references
+  gt_uv = gt_occ = None
+  if T_gt is not None and refs is not None:
+    gt_uv, gt_occ = oracle.query_truth(refs.points, T_gt, crop.K_crop, crop.M, depth, config.image_size,
+                                       config.data.occlusion_tau)
+  vis.draw_estimate(path, image=image, K=K, mesh=obj.mesh, crop=crop.rgb,
+                    refs=None if refs is None else refs.rgb, ref_uv=None if refs is None else refs.uv,
+                    ref_occ=None if refs is None else refs.occ, pred_uv=estimate.uv, pred_occ_prob=estimate.occ_prob,
+                    tau_occ=config.eval.tau_occ, gt_uv=gt_uv, gt_occ=gt_occ, T_gt=T_gt, T_pred=estimate.T_m2c,
+                    box=detection.box, seed=config.seed,
+                    title=f'scene {detection.scene_id} image {detection.im_id} object {detection.obj_id}')
+
+
+def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, detections: str, output: str,
+             split: str = 'test', vis_dir: str | None = None, progress: bool = True) -> dict:
+  """Estimates the poses of every detection, writes the BOP19 CSV `output` and returns its scores.
+
+  config: an experiment config (its eval section picks the method and references); workdir: the training run
+  whose newest checkpoint is evaluated (method 'network' or 'retrieval'); dataset_dir: a BOP dataset;
+  detections: 'gt' or a CNOS-format JSON; output: METHOD_DATASET-SPLIT.csv; split: the dataset's folder;
+  vis_dir: where to write pictures of config.eval.vis_count sampled detections, or None.
+  Returns the scorer's dict (AR, AR_MSSD, AR_MSPD, AR_VSD, recalls, ...) with num_detections, num_failed
+  (detections without a pose), num_images, seconds_per_image and checkpoint_step added.
+  """
+  check_config(config)
+  _, _, name_split = csv_io.parse_results_filename(output)
+  if name_split != split:
+    raise ValueError(f'{output}: the file name says split {name_split!r} but --split is {split!r}')
+  c = config.eval
+  needs_network = c.method == 'retrieval' or c.method == 'network' or c.references == 'retrieval'
+  network, step = load_network(config, workdir) if needs_network else (None, None)
+  all_detections = detections_lib.load_detections(dataset_dir, split, detections)
+  by_image = collections.defaultdict(list)  # (scene, image) -> [(index in all_detections, detection)]
+  for index, d in enumerate(all_detections):
+    by_image[d.scene_id, d.im_id].append((index, d))
+  logging.info('%d detections in %d images', len(all_detections), len(by_image))
+
+  objects = {}
+  for obj_id in tqdm(sorted({d.obj_id for d in all_detections}), desc='onboarding', disable=not progress):
+    objects[obj_id] = onboard(obj_id, dataset_dir, config, network)
+  rng = np.random.default_rng(config.seed)
+  drawn = set()
+  if vis_dir:
+    drawn = set(rng.choice(len(all_detections), size=min(c.vis_count, len(all_detections)), replace=False).tolist())
+
+  rows, failed, times, scenes = [], 0, [], {}
+  for (scene_id, im_id), indexed in tqdm(sorted(by_image.items()), desc='images', disable=not progress):
+    indices, image_detections = zip(*indexed)
+    if scene_id not in scenes:
+      scenes[scene_id] = _Scene(dataset_dir, split, scene_id)
+    scene = scenes[scene_id]
+    if im_id not in scene.camera:
+      raise ValueError(f'{scene.path}/scene_camera.json: no camera for image {im_id}')
+    K = scene.camera[im_id].K
+    image = bop.read_rgb(bop.rgb_path(scene.path, im_id))
+    masks = [detections_lib.detection_mask(d, scene.path) for d in image_detections]
+    depth = scene.depth(im_id) if c.method == 'oracle' or drawn.intersection(indices) else None
+    gt_poses = [scene.gt_pose(d, c.oracle_match_iou) for d in image_detections]
+    methods.warm_up(network, len(image_detections), config)
+
+    start = time.perf_counter()
+    crops = [crop_query(image, K, d.box, mask, config.image_size, config.data.crop_scale,
+                        config.data.mask_background) for d, mask in zip(image_detections, masks)]
+    if c.method == 'network':
+      estimates = methods.network_estimates(network, objects, image_detections, crops, config, indices)
+    elif c.method == 'oracle':
+      def truth(i, points):
+        return _oracle_truth(points, gt_poses[i], crops[i], depth, config, rng)
+      estimates = methods.oracle_estimates(network, objects, image_detections, crops, truth, config, indices)
+    else:
+      estimates = methods.retrieval_estimates(network, objects, image_detections, crops, config)
+    elapsed = time.perf_counter() - start
+    times.append(elapsed)
+
+    for index, d, estimate, crop, T_gt in zip(indices, image_detections, estimates, crops, gt_poses):
+      if estimate.T_m2c is None:
+        failed += 1
+        logging.info('no pose for object %d in image %d/%d (box %s)', d.obj_id, scene_id, im_id, d.box)
+      else:
+        rows.append((scene_id, im_id, d.obj_id, estimate.score, estimate.T_m2c, elapsed))
+      if index in drawn:
+        path = os.path.join(vis_dir, f'{scene_id:06d}_{im_id:06d}_obj{d.obj_id:06d}_det{index}.png')
+        _draw(path, objects[d.obj_id], image, K, crop, estimate, T_gt, depth, d, config)
+
+  csv_io.write_results(output, csv_io.make_estimates(rows))
+  if failed:
+    logging.warning('%d of %d detections got no pose', failed, len(all_detections))
+  scores = score_results(dataset_dir, output, progress=progress)
+  scores.update({'num_detections': len(all_detections), 'num_failed': failed, 'num_images': len(by_image),
+                 'seconds_per_image': float(np.mean(times)) if times else 0.0, 'checkpoint_step': step})
+  return scores
+
+
+def _oracle_truth(points, T_gt, crop, depth, config, rng):
+  """(u0, O0) of the points in the crop of a detection whose gt pose is T_gt, u0 noised by
+  eval.oracle_noise_px; None for a detection that matches no gt instance."""
+  if T_gt is None:
+    return None
+  uv, occ = oracle.query_truth(points, T_gt, crop.K_crop, crop.M, depth, config.image_size,
+                               config.data.occlusion_tau)
+  return oracle.add_noise(uv, occ, config.eval.oracle_noise_px, rng), occ
