@@ -65,6 +65,10 @@ def test_sphere_depth_and_silhouette():
   # The silhouette of a sphere on the optical axis is a circle of radius f r / sqrt(d^2 - r^2) pixels.
   circle = np.pi * (focal * radius / np.sqrt(distance ** 2 - radius ** 2)) ** 2
   assert abs((render.instance == 0).sum() - circle) / circle < 0.005
+  # ...centred on the principal point ((W - 1) / 2, (H - 1) / 2): rays through pixel corners instead of
+  # centres would move it by half a pixel.
+  rows, cols = np.nonzero(render.instance == 0)
+  np.testing.assert_allclose([cols.mean(), rows.mean()], camera.project(np.array([0, 0, distance]), K), atol=0.05)
 
 
 def _two_object_scene():
