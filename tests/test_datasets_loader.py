@@ -102,7 +102,7 @@ def test_corrupt_shard_is_skipped_with_a_warning_then_an_error(config, tmp_path)
 
 def test_missing_bank_is_a_bad_sample(config, tmp_path):
   c = _copy(config, tmp_path)
-  bank = sorted(f for f in os.listdir(os.path.join(c.data.dataset_dir, 'banks')) if f.endswith('.rgb.npy'))[0]
+  bank = sorted(f for f in os.listdir(os.path.join(c.data.dataset_dir, 'banks')) if f.endswith('.views.npy'))[0]
   os.remove(os.path.join(c.data.dataset_dir, 'banks', bank))
   with pytest.warns(UserWarning, match=bank):
     for step in range(4):

@@ -65,7 +65,7 @@ def test_prepared_sample_is_consistent():
                                     light=FLAT)
   scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
   bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
-  record = prepare.make_sample(scene, 0, bank, config, np.random.default_rng(0))
+  record = prepare.make_sample(scene, 0, shards.views_of_bank(bank), config, np.random.default_rng(0))
   visible = record['query_occ'] == 0
   assert visible.sum() >= 10
   # Projecting p with the query pose and K' gives u0.
@@ -106,7 +106,7 @@ def test_killed_preparation_leaves_no_partial_shard_and_resumes(tmp_path, monkey
 
   def killed_on_second_shard(file, array, **kwargs):
     calls.append(array.dtype)
-    if len(calls) == 4:  # the rgb copies of the two banks, shard 0, then shard 1 dies half-written
+    if len(calls) == 4:  # the views files of the two banks, shard 0, then shard 1 dies half-written
       file.write(b'partial bytes')
       raise KeyboardInterrupt
     return real_save(file, array, **kwargs)

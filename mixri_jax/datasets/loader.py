@@ -92,12 +92,12 @@ class Loader:
     try:
       records = self._array(path)
       record = np.array(records[sample - self._starts[shard]])
-      bank_path = shards.bank_rgb_path(self.dataset_dir, int(record['obj_id']))
-      bank = self._array(bank_path)
+      bank_path = shards.bank_views_path(self.dataset_dir, int(record['obj_id']))
+      views = self._array(bank_path)
       ids = record['ref_ids'].astype(np.int64)
-      if ids.min() < 0 or ids.max() >= len(bank):
+      if ids.min() < 0 or ids.max() >= len(views):
         raise BadSample(f'{path}: sample {sample - self._starts[shard]} names views outside {bank_path}')
-      refs = np.asarray(bank[ids])
+      refs = np.asarray(views['rgb'][ids])
     except (FormatError, OSError, ValueError, IndexError) as error:
       raise BadSample(str(error).splitlines()[0]) from None
     for name in ('K_crop', 'T_m2c', 'points', 'ref_uv', 'query_uv'):

@@ -9,7 +9,6 @@ Source shard j becomes prepared shard j; process I of K takes the shards j with 
 work without talking to each other. Every sample is a pure function of (config.seed, split, shard, scene,
 instance), so a resumed or re-split preparation writes the same bytes.
 """
-import collections
 import os
 
 import numpy as np
@@ -46,52 +45,50 @@ def jitter_box(box_xywh, jitter, rng):
 
 
 class Banks:
-  """Reference banks of a prepared dataset, rendered on first use from the source's meshes and cached.
+  """Reference banks of a prepared dataset, rendered on first use from the source's meshes.
 
-  get(obj_id) -> refs.RefBank; the bank's .npz and its uncompressed rgb copy for the loader are written
-  atomically, so processes that need the same bank at once at worst render it twice.
+  get(obj_id) -> the memory-mapped views (shards.views_dtype) of its bank. The .npz bank and its views file
+  are written atomically, so processes that need the same bank at once at worst render it twice; the views
+  are those of the .npz as stored (depth quantised by RefBank.save), whichever process rendered them, since the
+  samples must not depend on that.
   """
 
-  def __init__(self, out, source, image_size, capacity=8):
-    self.out, self.source, self.image_size, self.capacity = out, source, image_size, capacity
-    self._cache = collections.OrderedDict()
+  def __init__(self, out, source, image_size):
+    self.out, self.source, self.image_size = out, source, image_size
+    self._views = {}
 
   def ensure(self, obj_id):
-    """Renders and stores the bank of `obj_id` unless both of its files exist."""
-    if os.path.exists(shards.bank_path(self.out, obj_id)) and os.path.exists(shards.bank_rgb_path(self.out, obj_id)):
-      return
-    bank = refs.render_bank(self.source.load_mesh(obj_id), size=self.image_size)
-    bank.save(shards.bank_path(self.out, obj_id))
-    shards.save_array(shards.bank_rgb_path(self.out, obj_id), bank.rgb)
+    """Renders and stores the bank of `obj_id` unless it exists, then its views file unless that exists."""
+    bank_path, views_path = shards.bank_path(self.out, obj_id), shards.bank_views_path(self.out, obj_id)
+    if not os.path.exists(bank_path):
+      refs.render_bank(self.source.load_mesh(obj_id), size=self.image_size).save(bank_path)
+    if not os.path.exists(views_path):
+      shards.save_array(views_path, shards.views_of_bank(refs.RefBank.load(bank_path)))
 
   def get(self, obj_id):
-    """The bank as stored (depth quantised by RefBank.save), whichever process rendered it: samples must not
-    depend on that."""
-    if obj_id in self._cache:
-      self._cache.move_to_end(obj_id)
-      return self._cache[obj_id]
-    self.ensure(obj_id)
-    bank = refs.RefBank.load(shards.bank_path(self.out, obj_id))
-    if bank.rgb.shape[1] != self.image_size:
-      raise ValueError(f'{shards.bank_path(self.out, obj_id)}: bank of {bank.rgb.shape[1]} px, config wants '
-                       f'{self.image_size}')
-    self._cache[obj_id] = bank
-    if len(self._cache) > self.capacity:
-      self._cache.popitem(last=False)
-    return bank
+    if obj_id not in self._views:
+      self.ensure(obj_id)
+      views = shards.open_array(shards.bank_views_path(self.out, obj_id))
+      if views.dtype != shards.views_dtype(self.image_size):
+        raise ValueError(f'{shards.bank_views_path(self.out, obj_id)}: views of another size than the config\'s '
+                         f'image_size {self.image_size}')
+      self._views[obj_id] = views
+    return self._views[obj_id]
 
 
-def make_sample(scene, instance_index, bank, config, rng):
-  """One training sample (a record of shards.sample_dtype) for instance `instance_index` of `scene`."""
+def make_sample(scene, instance_index, views, config, rng):
+  """One training sample (a record of shards.sample_dtype) for instance `instance_index` of `scene`, with
+  references from `views`, the [V] bank views (shards.views_dtype) of its object."""
   size, data = config.image_size, config.data
   instance = scene.instances[instance_index]
   box = jitter_box(instance.bbox_visib, data.box_jitter, rng)
   crop = crop_query(scene.rgb, scene.K, box, instance.mask_visib, size, data.crop_scale, data.mask_background)
   depth = camera.warp_crop(scene.depth, crop.M, size, nearest=True)
-  ref_ids = refs.select_views(bank.T_m2c, config.num_refs, rng)
-  view = bank.take(ref_ids)
+  ref_ids = refs.select_views(views['T_m2c'], config.num_refs, rng)
+  chosen = views[ref_ids]
   points, ref_uv, ref_occ = correspond.reference_correspondences(
-      view.depth, view.mask, view.K, view.T_m2c, config.num_points, rng, data.occlusion_tau, data.erode_iterations)
+      chosen['depth'], chosen['depth'] > 0, chosen['K'], chosen['T_m2c'], config.num_points, rng,
+      data.occlusion_tau, data.erode_iterations)
   query_uv, query_occ = correspond.query_correspondences(points, crop.K_crop, instance.T_m2c, depth, size, size,
                                                          data.occlusion_tau)
   record = np.zeros((), shards.sample_dtype(size, config.num_refs, config.num_points))

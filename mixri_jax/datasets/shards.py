@@ -1,7 +1,8 @@
 """Prepared training data on disk: fixed-shape sample shards, their index, and one reference bank per object.
 
   DIR/banks/obj_{obj_id:06d}.npz        refs.RefBank (rgb, depth, mask, K, T_m2c of 162 views), compressed
-  DIR/banks/obj_{obj_id:06d}.rgb.npy    the same rgb [V, R, R, 3] uint8 uncompressed, memory-mapped by the loader
+  DIR/banks/obj_{obj_id:06d}.views.npy  the same views uncompressed (views_dtype), memory-mapped by the
+                                        preparation (depth, cameras) and the loader (rgb of S views)
   DIR/{split}/shard-{index:06d}.npy     a structured array [n] of samples (sample_dtype), memory-mapped
   DIR/{split}/meta.json                 what the shards were prepared with (sizes, source, shard count)
   DIR/{split}/index.json                written once every shard exists: [{"file", "count"}] in shard order
@@ -44,8 +45,25 @@ def bank_path(root, obj_id):
   return os.path.join(root, 'banks', f'obj_{obj_id:06d}.npz')
 
 
-def bank_rgb_path(root, obj_id):
-  return os.path.join(root, 'banks', f'obj_{obj_id:06d}.rgb.npy')
+def bank_views_path(root, obj_id):
+  return os.path.join(root, 'banks', f'obj_{obj_id:06d}.views.npy')
+
+
+def views_dtype(image_size):
+  """One reference view as stored for random access: rgb [R, R, 3] uint8, depth [R, R] float32 metres (0 =
+  background, so the mask is depth > 0), K [3, 3], T_m2c [4, 4] float32. Reading S views of a bank touches
+  only those S records, where the compressed .npz must be inflated whole (about 0.1 s at 112 px)."""
+  R = image_size
+  return np.dtype([('rgb', np.uint8, (R, R, 3)), ('depth', np.float32, (R, R)), ('K', np.float32, (3, 3)),
+                   ('T_m2c', np.float32, (4, 4))])
+
+
+def views_of_bank(bank):
+  """A refs.RefBank -> its [V] array of views_dtype."""
+  views = np.zeros(len(bank), views_dtype(bank.rgb.shape[1]))
+  for name in ('rgb', 'depth', 'K', 'T_m2c'):
+    views[name] = getattr(bank, name)
+  return views
 
 
 def _atomic(path, write):
