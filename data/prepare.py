@@ -8,10 +8,16 @@ Sizes (image_size, num_refs, num_points) and crop settings come from the config;
 --config.data.dataset_dir=OUT and the same config. Finished shards are skipped, so a killed run resumes;
 the split is complete when OUT/SPLIT/index.json exists (written by whichever process finishes last).
 """
+import os
+import sys
+
 from absl import app, flags
 from ml_collections import config_flags
 
-from mixri_jax.datasets import prepare
+# Configs import each other as `configs.paper`: the repository root must be importable from data/.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from mixri_jax.datasets import prepare  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config (configs/NAME.py).', lock_config=True)
 _SOURCE = flags.DEFINE_string('source', None, 'MegaPose-GSO (or gso_1M) dataset folder.', required=True)

@@ -1,6 +1,8 @@
 """Synthetic objects and scenes, and prepared samples: correspondences agree with the pose and with the
 pixels; preparation is atomic and resumable."""
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -140,3 +142,17 @@ def test_split_across_processes_equals_one_process(tmp_path):
   assert [count for _, count in a] == [count for _, count in b]
   for (path_a, _), (path_b, _) in zip(a, b):
     assert _same_file(path_a, path_b)
+
+
+def test_command_lines_generate_and_prepare(tmp_path):
+  repository = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  source, out = str(tmp_path / 'source'), str(tmp_path / 'prepared')
+  subprocess.run([sys.executable, 'data/make_synthetic.py', '--kind', 'train', '--out', source, '--num_objects', '2',
+                  '--num_images', '2', '--width', '80', '--height', '60', '--texture_size', '16',
+                  '--images_per_shard', '1'], cwd=repository, check=True, capture_output=True)
+  result = subprocess.run([sys.executable, 'data/prepare.py', '--config', 'configs/tiny.py', '--source', source,
+                           '--out', out, '--config.num_points=16'], cwd=repository, check=True, capture_output=True,
+                          text=True)
+  assert f'{out}/train: complete' in result.stdout
+  index = shards.read_index(os.path.join(out, 'train'))
+  assert len(index) == 2 and shards.open_array(index[0][0]).dtype['points'].shape == (16, 3)
