@@ -1,5 +1,6 @@
 """Training-data layouts: two-scene fixtures in MegaPose-GSO (BOP) and gso_1M layouts round-trip; bad input
 gives one-line errors that name the file."""
+import dataclasses
 import io
 import json
 import os
@@ -100,7 +101,7 @@ def test_gso_1m_round_trip(tmp_path):
       taken |= instance.mask_visib
   models = tmp_path / 'models_normalized'
   mesh = objects.make_object(0, texture_size=16)
-  normalised = mesh_lib.Mesh(**{**mesh.__dict__, 'vertices': mesh.vertices * 10})  # longest side 2
+  normalised = dataclasses.replace(mesh, vertices=mesh.vertices * 10)  # longest side 2
   for gso_id in ('alpha', 'beta'):
     os.makedirs(models / gso_id / 'meshes')
     mesh_lib.save_mesh(normalised, str(models / gso_id / 'meshes' / 'model.obj'))

@@ -53,7 +53,7 @@ def ensure_scenes(config, split, progress=True):
   meshes = synthetic.generated_meshes(config.seed, synthetic.object_ids(split, count), d.synthetic_texture_size,
                                       progress=progress)
   return synthetic.write_training_set(out, meshes, images, config.seed, split, scene_config(config),
-                                      d.synthetic_images_per_shard, progress=progress)
+                                      d.synthetic_images_per_shard, progress=progress, processes=d.num_workers)
 
 
 def ensure_synthetic(config, progress=True):

@@ -15,6 +15,7 @@ and are scaled by MESH_SCALE = 0.1 to metres on loading.
 The synthetic generator writes exactly this layout, so real and synthetic data share every line after
 `MegaPoseGSO`.
 """
+import dataclasses
 import json
 import os
 
@@ -140,7 +141,7 @@ def write_models(root, meshes):
   for obj_id, mesh in meshes.items():
     folder = os.path.join(root, 'models_normalized', gso_id(obj_id), 'meshes')
     os.makedirs(folder, exist_ok=True)
-    normalised = mesh_lib.Mesh(**{**mesh.__dict__, 'vertices': mesh.vertices / np.float32(MESH_SCALE)})
+    normalised = dataclasses.replace(mesh, vertices=mesh.vertices / np.float32(MESH_SCALE))
     mesh_lib.save_mesh(normalised, os.path.join(folder, 'model.obj'))
   path = os.path.join(root, 'gso_models.json')
   existing = {row['obj_id']: row['gso_id'] for row in load_json(path)} if os.path.exists(path) else {}

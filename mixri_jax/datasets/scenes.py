@@ -14,7 +14,6 @@ from mixri_jax.datasets import objects, textures
 from mixri_jax.datasets.records import Instance, Scene
 from mixri_jax.geometry.camera import pixel_centres, pixel_rays
 from mixri_jax.geometry.rotations import axis_angle_to_matrix, make_pose, random_rotation
-from mixri_jax.mesh import Mesh
 from mixri_jax.render import Light, render_scene
 
 REFERENCE_WIDTH = 640  # the width the focal range below is given for
@@ -95,7 +94,7 @@ def _distractor(rng, config):
   object) with longest side 0.05-0.16 m."""
   mesh = objects.make_object(rng.integers(2 ** 63), texture_size=config.texture_size, name='distractor')
   scale = np.float32(rng.uniform(0.25, 0.8))
-  return Mesh(**{**mesh.__dict__, 'vertices': mesh.vertices * scale})
+  return dataclasses.replace(mesh, vertices=mesh.vertices * scale)
 
 
 def _amodal_mask(mesh, pose, K, config):

@@ -5,6 +5,8 @@ and test objects never overlap: train ids start at TRAIN_START, validation at VA
 TEST_START. Images are pure functions of (seed, first id of the split, image index), which makes generation
 resumable shard by shard.
 """
+import concurrent.futures
+import multiprocessing
 import os
 
 import numpy as np
@@ -68,27 +70,50 @@ def image_key(index):
   return f'{index // 1000:06d}_{index % 1000:06d}'
 
 
+_worker_state = {}
+
+
+def _start_worker(meshes, seed, split, scene_config, rgb_extension):
+  _worker_state.update(meshes=meshes, seed=seed, split=split, scene_config=scene_config,
+                       rgb_extension=rgb_extension)
+
+
+def _write_shard(out, shard, indices):
+  """Renders images `indices` and writes them as shard `shard` (in a worker process or in this one)."""
+  state = _worker_state
+  rendered = [scenes.render_random_scene(image_rng(state['seed'], state['split'], i), state['meshes'], image_key(i),
+                                         state['scene_config']) for i in indices]
+  megapose_gso.write_shard(out, shard, rendered, state['rgb_extension'])
+  return len(indices)
+
+
 def write_training_set(out, meshes, num_images, seed, split='train', scene_config=scenes.SceneConfig(),
-                       images_per_shard=100, rgb_extension='.jpg', progress=True):
-  """Renders `num_images` scenes of `meshes` ({obj_id: Mesh}) into a MegaPose-GSO dataset at `out`.
+                       images_per_shard=100, rgb_extension='.jpg', progress=True, processes=1):
+  """Renders `num_images` scenes of `meshes` ({obj_id: Mesh}) into a MegaPose-GSO dataset at `out`, shard by
+  shard on `processes` processes (images are independent, so the result does not depend on their number).
 
   Finished shards are kept (generation resumes where it stopped); key_to_shard.json is written last, so a
   dataset with that file is complete. Returns `out`.
   """
   megapose_gso.write_models(out, meshes)
   num_shards = -(-num_images // images_per_shard)
-  key_to_shard = {}
+  shard_indices = {shard: range(shard * images_per_shard, min((shard + 1) * images_per_shard, num_images))
+                   for shard in range(num_shards)}
+  missing = [shard for shard in range(num_shards)
+             if not os.path.exists(os.path.join(out, megapose_gso.WEB_DIR, megapose_gso.shard_name(shard)))]
+  state = (meshes, seed, split, scene_config, rgb_extension)
   with tqdm.tqdm(total=num_images, desc=f'scenes {os.path.basename(out)}', disable=not progress) as bar:
-    for shard in range(num_shards):
-      indices = range(shard * images_per_shard, min((shard + 1) * images_per_shard, num_images))
-      key_to_shard.update({image_key(i): shard for i in indices})
-      if os.path.exists(os.path.join(out, megapose_gso.WEB_DIR, megapose_gso.shard_name(shard))):
-        bar.update(len(indices))
-        continue
-      rendered = []
-      for i in indices:
-        rendered.append(scenes.render_random_scene(image_rng(seed, split, i), meshes, image_key(i), scene_config))
-        bar.update(1)
-      megapose_gso.write_shard(out, shard, rendered, rgb_extension)
-  megapose_gso.write_key_to_shard(out, key_to_shard)
+    bar.update(num_images - sum(len(shard_indices[shard]) for shard in missing))
+    if processes > 1 and len(missing) > 1:
+      # Spawned, not forked: embree and numpy's thread pools do not survive a fork reliably.
+      context = multiprocessing.get_context('spawn')
+      with concurrent.futures.ProcessPoolExecutor(processes, context, _start_worker, state) as pool:
+        for done in pool.map(_write_shard, [out] * len(missing), missing, [shard_indices[s] for s in missing]):
+          bar.update(done)
+    else:
+      _start_worker(*state)
+      for shard in missing:
+        bar.update(_write_shard(out, shard, shard_indices[shard]))
+  megapose_gso.write_key_to_shard(out, {image_key(i): shard for shard, indices in shard_indices.items()
+                                        for i in indices})
   return out
