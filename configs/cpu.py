@@ -23,6 +23,7 @@ def get_config(arg=None):
   c.data.synthetic_width = 320
   c.data.synthetic_texture_size = 128
   c.data.synthetic_images_per_shard = 50
+  c.data.num_workers = 2
   c.optim.learning_rate = 3e-4
   c.optim.warmup_steps = 100
   c.optim.schedule = 'cosine'

@@ -21,37 +21,11 @@ DEPTH_SCALE = 0.1  # mm per depth-png unit
 DETECTIONS_FILE = 'detections_cnos.json'
 
 
-def _write_textured_ply(path, mesh):
-  """A UV-textured mesh as BOP stores one: binary ply in mm with texture_u/texture_v per vertex and the
-  texture named by a 'comment TextureFile' line, the png beside it (bop.write_model writes colours only)."""
-  texture_name = os.path.splitext(os.path.basename(path))[0] + '.png'
-  header = ('ply\nformat binary_little_endian 1.0\n'
-            f'comment TextureFile {texture_name}\n'
-            f'element vertex {len(mesh.vertices)}\n'
-            'property float x\nproperty float y\nproperty float z\n'
-            'property float texture_u\nproperty float texture_v\n'
-            f'element face {len(mesh.faces)}\nproperty list uchar int vertex_indices\nend_header\n')
-  vertices = np.zeros(len(mesh.vertices), [('xyz', '<f4', 3), ('uv', '<f4', 2)])
-  vertices['xyz'] = mesh.vertices / bop.MM
-  vertices['uv'] = mesh.uv
-  faces = np.zeros(len(mesh.faces), [('count', 'u1'), ('index', '<i4', 3)])
-  faces['count'] = 3
-  faces['index'] = mesh.faces
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  with open(path, 'wb') as f:
-    f.write(header.encode() + vertices.tobytes() + faces.tobytes())
-  bop.write_rgb(os.path.join(os.path.dirname(path), texture_name), mesh.texture)
-
-
 def write_models(dataset_dir, meshes):
   """models/ and models_eval/ (ply in mm, with textures) and their models_info.json, from {obj_id: Mesh}."""
   for eval_models in (False, True):
     for obj_id, mesh in meshes.items():
-      path = bop.model_path(dataset_dir, obj_id, eval_models)
-      if mesh.texture is not None:
-        _write_textured_ply(path, mesh)
-      else:
-        bop.write_model(path, mesh.vertices, mesh.faces, mesh.vertex_colors)
+      bop.write_model(bop.model_path(dataset_dir, obj_id, eval_models), mesh)
     bop.write_models_info(bop.models_info_path(dataset_dir, eval_models),
                           {obj_id: bop.model_info(mesh.vertices) for obj_id, mesh in meshes.items()})
 
