@@ -39,7 +39,7 @@ def contour_overlay(image: np.ndarray, mesh, K: np.ndarray, poses_and_colours) -
     mask = (_render(mesh, T_m2c, K, height, width).instance >= 0).astype(np.uint8)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     # Each outline thinner than the one before, so that coinciding outlines all stay visible.
-    cv2.drawContours(out, contours, -1, colour, thickness=thickness * (len(poses_and_colours) - order))
+    cv2.drawContours(out, contours, -1, colour, thickness=thickness + len(poses_and_colours) - 1 - order)
   return out
 
 

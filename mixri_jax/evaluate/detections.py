@@ -7,6 +7,7 @@ import dataclasses
 import os
 
 import numpy as np
+from absl import logging
 
 from mixri_jax.datasets import bop, cnos
 
@@ -50,13 +51,20 @@ def gt_detections(dataset_dir: str, split: str) -> list[Detection]:
 
 
 def file_detections(dataset_dir: str, path: str) -> list[Detection]:
-  """The detections of a CNOS-format JSON file that fall on a target (image, object)."""
+  """The detections of a CNOS-format JSON file that fall on a target (image, object); boxes without area are
+  dropped with a warning (nothing can be cropped from them)."""
   targets = _target_keys(dataset_dir)
-  detections = []
+  detections, empty = [], 0
   for d in cnos.read_detections(path):
-    if (d.scene_id, d.im_id, d.obj_id) in targets:
-      detections.append(Detection(d.scene_id, d.im_id, d.obj_id, tuple(float(v) for v in d.bbox), d.score,
-                                  rle=d.segmentation))
+    if (d.scene_id, d.im_id, d.obj_id) not in targets:
+      continue
+    if d.bbox[2] <= 0 or d.bbox[3] <= 0:
+      empty += 1
+      continue
+    detections.append(Detection(d.scene_id, d.im_id, d.obj_id, tuple(float(v) for v in d.bbox), d.score,
+                                rle=d.segmentation))
+  if empty:
+    logging.warning('%s: %d detections with an empty box skipped', path, empty)
   return detections
 
 

@@ -15,7 +15,10 @@ from mixri_jax.train.state import model_inputs
 
 def init_params(model: MixRI, config: ml_collections.ConfigDict):
   """Random parameters of `model`, seeded by config.seed (tests and benchmarks)."""
-  return jax.jit(model.init)({'params': jax.random.PRNGKey(config.seed)}, *model_inputs(config))['params']
+  # The zero inputs are constants of the jitted function: XLA then drops the forward pass that init traces,
+  # which halves the compile time.
+  init = jax.jit(lambda rng: model.init({'params': rng}, *model_inputs(config))['params'])
+  return init(jax.random.PRNGKey(config.seed))
 
 
 def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str):
@@ -39,7 +42,9 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
     raise FileNotFoundError(f'{directory}: no checkpoint to evaluate (train first, or set '
                             '--config.eval.random_init=True to evaluate an untrained network)')
   step = max(steps)
-  abstract = jax.eval_shape(lambda: init_params(model, config))
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  abstract = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device),
+                          jax.eval_shape(lambda: init_params(model, config)))
   restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
       item={'params': abstract}, partial_restore=True)))
   logging.info('restored the params of step %d from %s', step, directory)

@@ -23,7 +23,7 @@ from mixri_jax.datasets import bop
 from mixri_jax.evaluate import detections as detections_lib
 from mixri_jax.evaluate import methods, oracle
 from mixri_jax.evaluate.crops import crop_query
-from mixri_jax.evaluate.network import load_network
+from mixri_jax.evaluate.network import Network, load_network
 from mixri_jax.evaluate.onboarding import onboard
 
 METHODS = ('network', 'oracle', 'retrieval')
@@ -92,15 +92,18 @@ def _draw(path, obj, image, K, crop, estimate, T_gt, depth, detection, config):
 
 
 def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, detections: str, output: str,
-             split: str = 'test', vis_dir: str | None = None, progress: bool = True) -> dict:
+             split: str = 'test', vis_dir: str | None = None, network: Network | None = None,
+             progress: bool = True) -> dict:
   """Estimates the poses of every detection, writes the BOP19 CSV `output` and returns its scores.
 
   config: an experiment config (its eval section picks the method and references); workdir: the training run
   whose newest checkpoint is evaluated (method 'network' or 'retrieval'); dataset_dir: a BOP dataset;
   detections: 'gt' or a CNOS-format JSON; output: METHOD_DATASET-SPLIT.csv; split: the dataset's folder;
-  vis_dir: where to write pictures of config.eval.vis_count sampled detections, or None.
+  vis_dir: where to write pictures of config.eval.vis_count sampled detections, or None; network: an already
+  loaded `Network` (e.g. params held in memory by a training run), else restored from workdir when needed.
   Returns the scorer's dict (AR, AR_MSSD, AR_MSPD, AR_VSD, recalls, ...) with num_detections, num_failed
-  (detections without a pose), num_images, seconds_per_image and checkpoint_step added.
+  (detections without a pose), num_images, seconds_per_image, checkpoint_step (None: a given network or none)
+  and onboarding_s_per_object (model, bank from cache or rendered, references, bank descriptors) added.
   """
   check_config(config)
   _, _, name_split = csv_io.parse_results_filename(output)
@@ -108,7 +111,9 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
     raise ValueError(f'{output}: the file name says split {name_split!r} but --split is {split!r}')
   c = config.eval
   needs_network = c.method == 'retrieval' or c.method == 'network' or c.references == 'retrieval'
-  network, step = load_network(config, workdir) if needs_network else (None, None)
+  step = None
+  if needs_network and network is None:
+    network, step = load_network(config, workdir)
   all_detections = detections_lib.load_detections(dataset_dir, split, detections)
   by_image = collections.defaultdict(list)  # (scene, image) -> [(index in all_detections, detection)]
   for index, d in enumerate(all_detections):
@@ -116,8 +121,10 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
   logging.info('%d detections in %d images', len(all_detections), len(by_image))
 
   objects = {}
+  start = time.perf_counter()
   for obj_id in tqdm(sorted({d.obj_id for d in all_detections}), desc='onboarding', disable=not progress):
     objects[obj_id] = onboard(obj_id, dataset_dir, config, network)
+  onboarding_s = time.perf_counter() - start
   rng = np.random.default_rng(config.seed)
   drawn = set()
   if vis_dir:
@@ -167,7 +174,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
     logging.warning('%d of %d detections got no pose', failed, len(all_detections))
   scores = score_results(dataset_dir, output, progress=progress)
   scores.update({'num_detections': len(all_detections), 'num_failed': failed, 'num_images': len(by_image),
-                 'seconds_per_image': float(np.mean(times)) if times else 0.0, 'checkpoint_step': step})
+                 'seconds_per_image': float(np.mean(times)) if times else 0.0, 'checkpoint_step': step,
+                 'onboarding_s_per_object': onboarding_s / max(len(objects), 1)})
   return scores
 
 

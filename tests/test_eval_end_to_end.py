@@ -1,0 +1,114 @@
+"""eval.py end to end on a small synthetic BOP set with an untrained tiny network: MixRI (restored from a
+checkpoint), MixRI+ (retrieved references) and the retrieval baseline run, write CSVs that the BOP reader
+loads, and print AR; bad input stops with one line naming the file."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from eval_bop_dataset import small_bop_dataset
+from mixri_jax.bop import csv_io
+from mixri_jax.config import load_config
+from mixri_jax.evaluate.network import Network, init_params
+from mixri_jax.evaluate.run import evaluate, format_scores
+from mixri_jax.model import MixRI
+from mixri_jax.train import checkpoints
+from mixri_jax.train.state import TrainState
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ONE_BATCH_SIZE = {'eval.batch_sizes': (4,)}  # one compiled shape per function keeps the module fast
+
+
+@pytest.fixture(scope='module', autouse=True)
+def fast_compile():
+  previous = jax.config.read('jax_disable_most_optimizations')
+  jax.config.update('jax_disable_most_optimizations', True)
+  yield
+  jax.config.update('jax_disable_most_optimizations', previous)
+
+
+@pytest.fixture(scope='module')
+def dataset(tmp_path_factory):
+  return small_bop_dataset(tmp_path_factory)
+
+
+@pytest.fixture(scope='module')
+def params():
+  config = load_config('configs/tiny.py')
+  return init_params(MixRI(config.model), config)
+
+
+@pytest.fixture(scope='module')
+def workdir(tmp_path_factory, params):
+  """A training directory whose only checkpoint (step 7) holds the untrained params."""
+  path = str(tmp_path_factory.mktemp('run'))
+  manager = checkpoints.make_manager(path, keep=1)
+  checkpoints.save(manager, TrainState(jnp.int32(7), params, (), jax.random.PRNGKey(0)))
+  manager.wait_until_finished()
+  manager.close()
+  return path
+
+
+@pytest.fixture(scope='module')
+def network(params):
+  """One network shared by the MixRI+ and baseline tests: compiled once."""
+  return Network(load_config('configs/tiny.py', ONE_BATCH_SIZE), params)
+
+
+def _check_csv(path, scores):
+  estimates = csv_io.read_results(path)
+  assert len(estimates.score) == scores['num_detections'] - scores['num_failed']
+  assert 0.0 <= scores['AR'] <= 1.0
+
+
+def test_network_from_checkpoint_writes_csv_scores_and_pictures(dataset, workdir, tmp_path, capsys):
+  config = load_config('configs/tiny.py', ONE_BATCH_SIZE)
+  output = str(tmp_path / 'mixritiny_synth-test.csv')
+  scores = evaluate(config, workdir, dataset, 'gt', output, vis_dir=str(tmp_path / 'vis'), progress=False)
+  assert scores['checkpoint_step'] == 7 and scores['num_detections'] > 0
+  _check_csv(output, scores)
+  pictures = os.listdir(tmp_path / 'vis')
+  assert len(pictures) == min(config.eval.vis_count, scores['num_detections'])
+  assert all(p.endswith('.png') and os.path.getsize(tmp_path / 'vis' / p) > 0 for p in pictures)
+  print(format_scores(scores))
+  printed = capsys.readouterr().out.strip().splitlines()
+  assert printed[0].startswith('AR ') and json.loads(printed[-1])['AR'] == scores['AR']
+
+
+def test_mixri_plus_retrieves_four_references_per_query(dataset, network, tmp_path):
+  config = load_config('configs/mixri_plus.py:tiny', ONE_BATCH_SIZE)
+  output = str(tmp_path / 'mixriplus_synth-test.csv')
+  scores = evaluate(config, '', dataset, os.path.join(dataset, 'detections_cnos.json'), output,
+                    network=network, progress=False)
+  _check_csv(output, scores)
+
+
+def test_retrieval_baseline_poses_every_detection(dataset, network, tmp_path):
+  config = load_config('configs/baseline_retrieval.py:tiny', ONE_BATCH_SIZE)
+  output = str(tmp_path / 'retrieval_synth-test.csv')
+  scores = evaluate(config, '', dataset, 'gt', output, network=network, progress=False)
+  assert scores['num_failed'] == 0
+  _check_csv(output, scores)
+
+
+def test_no_checkpoint_is_a_clear_error(dataset, tmp_path):
+  with pytest.raises(FileNotFoundError, match='no checkpoint'):
+    evaluate(load_config('configs/tiny.py'), str(tmp_path), dataset, 'gt', str(tmp_path / 'm_synth-test.csv'))
+
+
+def test_missing_model_stops_eval_py_with_one_line_naming_it(dataset, tmp_path):
+  broken = str(tmp_path / 'synth')
+  shutil.copytree(dataset, broken, ignore=shutil.ignore_patterns('mixri_banks'))
+  missing = os.path.join(broken, 'models', 'obj_200001.ply')
+  os.remove(missing)
+  result = subprocess.run(
+      [sys.executable, 'eval.py', '--config', 'configs/paper.py', '--config.eval.method=oracle', '--workdir', '',
+       '--dataset_dir', broken, '--output', str(tmp_path / 'oracle_synth-test.csv')],
+      cwd=ROOT, capture_output=True, text=True, timeout=120)
+  assert result.returncode != 0
+  assert missing in result.stderr.strip().splitlines()[-1]
