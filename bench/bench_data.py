@@ -77,7 +77,8 @@ def main(argv):
     with _Timer() as t:
       prepare.prepare_split(source, out, config, progress=False)
     count = sum(c for _, c in shards.read_index(os.path.join(out, 'train')))
-    results.update(prepared_samples=count, prepared_samples_per_s=count / t.wall, cpu_prepared_samples_per_s=count / t.cpu)
+    results.update(prepared_samples=count, prepared_samples_per_s=count / t.wall,
+                   cpu_prepared_samples_per_s=count / t.cpu)
 
     data = loader.Loader(config, dataset_dir=out)
     batches = data.iterate(0)

@@ -23,7 +23,8 @@ def augment_query(image, rng, p=0.8, keep_background=True):
     return image
   picture = Image.fromarray(image)
   if draws[1] < BLUR_P:
-    picture = picture.filter(ImageFilter.GaussianBlur(float(BLUR_RADIUS[0] + draws[2] * (BLUR_RADIUS[1] - BLUR_RADIUS[0]))))
+    radius = BLUR_RADIUS[0] + draws[2] * (BLUR_RADIUS[1] - BLUR_RADIUS[0])
+    picture = picture.filter(ImageFilter.GaussianBlur(float(radius)))
   for k, (probability, enhancer, (low, high)) in enumerate(_ENHANCERS):
     if draws[3 + 2 * k] < probability:
       picture = enhancer(picture).enhance(float(low + draws[4 + 2 * k] * (high - low)))

@@ -18,12 +18,14 @@ The synthetic generator writes exactly this layout, so real and synthetic data s
 import dataclasses
 import json
 import os
+import shutil
+import tempfile
 
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
 from mixri_jax.datasets import cnos
-from mixri_jax.datasets.records import (FormatError, Instance, Scene, decode_image, encode_image,
+from mixri_jax.datasets.records import (FormatError, Instance, Scene, atomic_write, decode_image, encode_image,
                                         iter_tar_samples, load_json, mask_box, parse_json, require,
                                         write_tar_samples)
 from mixri_jax.geometry.rotations import make_pose
@@ -120,34 +122,43 @@ def decode_scene(key, sample, source, amodal_masks=False):
 # ------------------------------------------------------------------------------------------ writing
 
 def write_shard(root, index, scenes, rgb_extension='.jpg'):
-  """Writes ROOT/train_pbr_web/shard-{index}.tar from Scenes, atomically (temp file, then rename)."""
-  path = os.path.join(root, WEB_DIR, shard_name(index))
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  write_tar_samples(path + '.tmp', [(scene.key, encode_scene(scene, rgb_extension)) for scene in scenes])
-  os.replace(path + '.tmp', path)
+  """Writes ROOT/train_pbr_web/shard-{index}.tar from Scenes, atomically."""
+  write_tar_samples(os.path.join(root, WEB_DIR, shard_name(index)),
+                    [(scene.key, encode_scene(scene, rgb_extension)) for scene in scenes])
+
+
+def _write_json(path, content):
+  atomic_write(path, lambda f: f.write(json.dumps(content).encode()))
 
 
 def write_key_to_shard(root, key_to_shard):
   """ROOT/train_pbr_web/key_to_shard.json from {key: shard index}."""
-  path = os.path.join(root, WEB_DIR, 'key_to_shard.json')
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  with open(path + '.tmp', 'w') as f:
-    json.dump(dict(sorted(key_to_shard.items())), f)
-  os.replace(path + '.tmp', path)
+  _write_json(os.path.join(root, WEB_DIR, 'key_to_shard.json'), dict(sorted(key_to_shard.items())))
 
 
 def write_models(root, meshes):
-  """{obj_id: Mesh (metres)} -> normalised OBJ meshes (x 1 / MESH_SCALE) and ROOT/gso_models.json."""
+  """{obj_id: Mesh (metres)} -> normalised OBJ meshes (x 1 / MESH_SCALE) and ROOT/gso_models.json.
+
+  Each model folder is written under a temporary name and renamed: one that exists is complete and kept.
+  """
+  models = os.path.join(root, 'models_normalized')
+  os.makedirs(models, exist_ok=True)
   for obj_id, mesh in meshes.items():
-    folder = os.path.join(root, 'models_normalized', gso_id(obj_id), 'meshes')
-    os.makedirs(folder, exist_ok=True)
+    target = os.path.join(models, gso_id(obj_id))
+    if os.path.exists(target):
+      continue
+    temporary = tempfile.mkdtemp(dir=models, prefix=f'.{gso_id(obj_id)}.')
+    os.makedirs(os.path.join(temporary, 'meshes'))
     normalised = dataclasses.replace(mesh, vertices=mesh.vertices / np.float32(MESH_SCALE))
-    mesh_lib.save_mesh(normalised, os.path.join(folder, 'model.obj'))
+    mesh_lib.save_mesh(normalised, os.path.join(temporary, 'meshes', 'model.obj'))
+    try:
+      os.rename(temporary, target)
+    except OSError:  # another process finished the same object first
+      shutil.rmtree(temporary)
   path = os.path.join(root, 'gso_models.json')
   existing = {row['obj_id']: row['gso_id'] for row in load_json(path)} if os.path.exists(path) else {}
   existing.update({int(obj_id): gso_id(obj_id) for obj_id in meshes})
-  with open(path, 'w') as f:
-    json.dump([{'obj_id': k, 'gso_id': v} for k, v in sorted(existing.items())], f)
+  _write_json(path, [{'obj_id': k, 'gso_id': v} for k, v in sorted(existing.items())])
 
 
 # ------------------------------------------------------------------------------------------ reading

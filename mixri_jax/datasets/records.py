@@ -6,7 +6,9 @@ Readers: `megapose_gso` (MegaPose-GSO as hosted by BOP; also what the synthetic 
 import dataclasses
 import io
 import json
+import os
 import tarfile
+import tempfile
 
 import cv2
 import numpy as np
@@ -125,12 +127,30 @@ def iter_tar_samples(path):
     yield key, sample
 
 
+def atomic_write(path, write):
+  """Calls write(binary file) on a fresh temporary file beside `path`, then renames it to `path`: a file that
+  exists is complete, and processes writing the same file at once do not mix their bytes."""
+  folder = os.path.dirname(os.path.abspath(path))
+  os.makedirs(folder, exist_ok=True)
+  handle, temporary = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path), suffix='.tmp')
+  try:
+    with os.fdopen(handle, 'wb') as f:
+      write(f)
+    os.replace(temporary, path)
+  except BaseException:
+    os.unlink(temporary)
+    raise
+
+
 def write_tar_samples(path, samples):
-  """Writes [(key, {suffix: bytes})] as an uncompressed webdataset tar at `path` (members key.suffix)."""
-  with tarfile.open(path, 'w') as tar:
-    for key, files in samples:
-      for suffix, data in files.items():
-        info = tarfile.TarInfo(f'{key}.{suffix}')
-        info.size = len(data)
-        tar.addfile(info, io.BytesIO(data))
+  """Writes [(key, {suffix: bytes})] as an uncompressed webdataset tar at `path` (members key.suffix),
+  atomically."""
+  def write(f):
+    with tarfile.open(fileobj=f, mode='w') as tar:
+      for key, files in samples:
+        for suffix, data in files.items():
+          info = tarfile.TarInfo(f'{key}.{suffix}')
+          info.size = len(data)
+          tar.addfile(info, io.BytesIO(data))
+  atomic_write(path, write)
 

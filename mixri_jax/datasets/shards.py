@@ -13,11 +13,10 @@ object fields, read with allow_pickle=False.
 """
 import json
 import os
-import tempfile
 
 import numpy as np
 
-from mixri_jax.datasets.records import FormatError, load_json
+from mixri_jax.datasets.records import FormatError, atomic_write, load_json
 
 KEY_LENGTH = 32  # bytes of a scene key kept in a sample, for messages
 
@@ -66,28 +65,14 @@ def views_of_bank(bank):
   return views
 
 
-def _atomic(path, write):
-  """Calls write(file) on a temporary file beside `path`, then renames it to `path`."""
-  folder = os.path.dirname(os.path.abspath(path))
-  os.makedirs(folder, exist_ok=True)
-  handle, temporary = tempfile.mkstemp(dir=folder, prefix='.' + os.path.basename(path), suffix='.tmp')
-  try:
-    with os.fdopen(handle, 'wb') as f:
-      write(f)
-    os.replace(temporary, path)
-  except BaseException:
-    os.unlink(temporary)
-    raise
-
-
 def save_array(path, array):
   """np.save(path, array) atomically."""
-  _atomic(path, lambda f: np.save(f, np.ascontiguousarray(array), allow_pickle=False))
+  atomic_write(path, lambda f: np.save(f, np.ascontiguousarray(array), allow_pickle=False))
 
 
 def save_json(path, content):
   """JSON file written atomically."""
-  _atomic(path, lambda f: f.write(json.dumps(content, indent=1, sort_keys=True).encode()))
+  atomic_write(path, lambda f: f.write(json.dumps(content, indent=1, sort_keys=True).encode()))
 
 
 def open_array(path):
