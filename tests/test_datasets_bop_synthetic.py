@@ -71,8 +71,8 @@ def test_user_meshes_in_both_layouts(tmp_path):
     mesh = objects.make_object(i, texture_size=16)
     os.makedirs(flat, exist_ok=True)
     mesh_lib.save_mesh(mesh, str(flat / f'thing_{i}.obj'))
-    os.makedirs(nested / f'thing_{i}')
-    mesh_lib.save_mesh(mesh, str(nested / f'thing_{i}' / 'model.obj'))
+    os.makedirs(nested / f'thing_{i}' / 'meshes')  # as Google Scanned Objects
+    mesh_lib.save_mesh(mesh, str(nested / f'thing_{i}' / 'meshes' / 'model.obj'))
   for folder in (flat, nested):
     meshes = synthetic.user_meshes(str(folder), 'test')
     assert sorted(meshes) == [synthetic.TEST_START, synthetic.TEST_START + 1]

@@ -36,7 +36,7 @@ def generated_meshes(seed, ids, texture_size=256, progress=False):
 
 def user_mesh_paths(folder):
   """The mesh files of a user folder, sorted: one obj/ply/glb per object directly in `folder`, or one
-  sub-folder per object holding one such file (its OBJ's material and texture files beside it)."""
+  sub-folder per object holding one such file at any depth (with its OBJ's material and textures)."""
   if not os.path.isdir(folder):
     raise FileNotFoundError(f'{folder}: no such mesh folder')
   paths = []
@@ -45,10 +45,12 @@ def user_mesh_paths(folder):
     if os.path.isfile(path) and name.lower().endswith(MESH_EXTENSIONS):
       paths.append(path)
     elif os.path.isdir(path):
-      inside = sorted(f for f in os.listdir(path) if f.lower().endswith(MESH_EXTENSIONS))
+      # Searched to any depth, so that a scanned-object folder (GSO: NAME/meshes/model.obj) counts as one.
+      inside = sorted(os.path.join(parent, f) for parent, _, files in os.walk(path) for f in files
+                      if f.lower().endswith(MESH_EXTENSIONS))
       if len(inside) != 1:
         raise ValueError(f'{path}: expected exactly one .obj/.ply/.glb file per object folder, found {len(inside)}')
-      paths.append(os.path.join(path, inside[0]))
+      paths.append(inside[0])
   if not paths:
     raise ValueError(f'{folder}: no .obj/.ply/.glb meshes')
   return paths
