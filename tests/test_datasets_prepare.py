@@ -120,6 +120,9 @@ def test_killed_preparation_leaves_no_partial_shard_and_resumes(tmp_path, monkey
   assert sorted(os.listdir(os.path.join(out, 'train'))) == ['meta.json', 'shard-000000.npy']
   with pytest.raises(ValueError, match='preparation incomplete: 1 of 2 shards'):
     shards.read_index(os.path.join(out, 'train'))
+  # A SIGKILL, unlike an exception, leaves its temporary file behind: it must not count as a shard.
+  with open(os.path.join(out, 'train', '.shard-000001.npy.killed.tmp'), 'wb') as f:
+    f.write(b'partial bytes')
   first = os.stat(os.path.join(out, 'train', 'shard-000000.npy')).st_mtime_ns
   assert prepare.prepare_split(source, out, config, progress=False)
   assert os.stat(os.path.join(out, 'train', 'shard-000000.npy')).st_mtime_ns == first  # skipped, not redone
