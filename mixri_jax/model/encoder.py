@@ -68,10 +68,11 @@ class Encoder(nn.Module):
     if 2 * math.prod(self.stage_strides) != 8:
       raise ValueError(f'the encoder must have output stride 8, stage_strides={self.stage_strides}')
     x = normalise_images(images, self.dtype)
-    x = LiftingConv(self.stem_fields, 6, self.rotations, stride=2, padding=2, dtype=self.dtype)(x)
-    x = nn.relu(FieldNorm(self.rotations, dtype=self.dtype)(x))
-    for fields, stride in zip(self.stage_fields, self.stage_strides):
+    x = LiftingConv(self.stem_fields, 6, self.rotations, stride=2, padding=2, dtype=self.dtype, name='stem')(x)
+    x = nn.relu(FieldNorm(self.rotations, dtype=self.dtype, name='stem_norm')(x))
+    for stage, (fields, stride) in enumerate(zip(self.stage_fields, self.stage_strides)):
       for block in range(self.blocks_per_stage):
-        x = ResidualBlock(fields, stride if block == 0 else 1, self.rotations, self.dtype)(x)
-    x = GroupConv(self.dim, 1, self.rotations, dtype=self.dtype)(x)
+        x = ResidualBlock(fields, stride if block == 0 else 1, self.rotations, self.dtype,
+                          name=f'stage{stage}_block{block}')(x)
+    x = GroupConv(self.dim, 1, self.rotations, dtype=self.dtype, name='to_dim')(x)
     return group_pool(x, self.rotations)

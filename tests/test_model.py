@@ -1,0 +1,213 @@
+"""The MixRI network (mixri_jax/model): size, equivariance, masking, compile-once, tiny forward + loss, overfit."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from mixri_jax import summary
+from mixri_jax.config import load_config
+from mixri_jax.losses import mixri_loss
+from mixri_jax.model import MixRI
+from mixri_jax.model.attention import masked_attention
+from mixri_jax.model.encoder import Encoder
+from mixri_jax.model.equivariant import rotated_filters
+from random_batch import random_batch
+
+INPUTS = ('query', 'refs', 'ref_uv', 'ref_occ')
+
+
+@pytest.fixture(scope='module', autouse=True)
+def fast_compiles():
+  """These tests are compile-bound on CPU: skip XLA's expensive passes (results are the same)."""
+  previous = jax.config.read('jax_disable_most_optimizations')
+  jax.config.update('jax_disable_most_optimizations', True)
+  yield
+  jax.config.update('jax_disable_most_optimizations', previous)
+
+
+def _init(config, batch):
+  return jax.jit(MixRI(config.model).init)(jax.random.key(0), *[batch[k] for k in INPUTS])['params']
+
+
+@pytest.fixture(scope='module')
+def tiny():
+  """The tiny config, its parameters, a batch and one jitted forward + loss."""
+  config = load_config('configs/tiny.py')
+  batch = random_batch(config, batch_size=2)
+  model = MixRI(config.model)
+
+  @jax.jit
+  def evaluate(params, batch):
+    outputs = model.apply({'params': params}, *[batch[k] for k in INPUTS])
+    loss, metrics = mixri_loss(outputs, batch, config.loss, config.image_size)
+    return outputs, loss, metrics
+
+  return config, model, _init(config, batch), batch, evaluate
+
+
+def test_parameter_count_at_the_paper_config():
+  params = summary.param_shapes(load_config('configs/paper.py'))   # eval_shape: nothing compiles
+  total = summary.count(params)
+  assert abs(total - 5.3e6) <= 0.1 * 5.3e6                        # paper Table 1: 5.3 M
+  assert total == 5_090_674
+  per_module = summary.params_per_module(params, depth=1)
+  # Six pre-norm blocks of 789,760 (SAP, SAF, four in MARQ), two context LayerNorms, the fused token.
+  assert per_module['mixer'] == 6 * 789_760 + 2 * 512 + 256
+  assert per_module['encoder'] == 344_320
+
+
+def test_parameter_count_at_the_tiny_config():
+  assert summary.count(summary.param_shapes(load_config('configs/tiny.py'))) == 55_494
+
+
+def test_forward_and_loss_at_the_tiny_config(tiny):
+  config, _, params, batch, evaluate = tiny
+  outputs, loss, metrics = evaluate(params, batch)
+  cells = config.image_size // 8
+  assert outputs['uv'].shape == (2, config.num_points, 2) and outputs['uv'].dtype == jnp.float32
+  assert outputs['occ_logit'].shape == (2, config.num_points)
+  assert outputs['heatmap'].shape == (2, config.num_points, cells, cells)
+  # The soft-argmax returns a weighted mean of cell centres: inside [3.5, size - 4.5] crop pixels.
+  assert np.all((outputs['uv'] >= 3.5) & (outputs['uv'] <= config.image_size - 4.5))
+  assert np.isfinite(float(loss)) and set(metrics) >= {'loss', 'loss_occ', 'loss_loc'}
+
+
+def test_forward_and_loss_compile_once_per_shape(tiny):
+  config, _, params, _, evaluate = tiny
+  for seed in (1, 2, 3):
+    jax.block_until_ready(evaluate(params, random_batch(config, batch_size=2, seed=seed)))
+  assert evaluate._cache_size() == 1
+
+
+def test_tokens_of_occluded_points_and_frames_do_not_change_the_outputs(tiny):
+  config, _, params, batch, evaluate = tiny
+  batch = dict(batch)
+  batch['ref_occ'] = batch['ref_occ'].copy()
+  batch['ref_occ'][0, 2] = 1.0                       # reference 2 of sample 0 sees no point at all
+  rng = np.random.default_rng(7)
+  changed = dict(batch)
+  occluded = batch['ref_occ'][..., None] > 0
+  changed['ref_uv'] = np.where(occluded, rng.uniform(0, config.image_size - 1, batch['ref_uv'].shape),
+                               batch['ref_uv']).astype(np.float32)
+  changed['refs'] = batch['refs'].copy()
+  changed['refs'][0, 2] = rng.integers(0, 256, changed['refs'][0, 2].shape, dtype=np.uint8)
+  before, after = evaluate(params, batch)[0], evaluate(params, changed)[0]
+  for key in before:
+    assert np.all(np.isfinite(before[key]))
+    np.testing.assert_allclose(after[key], before[key], atol=1e-6, err_msg=key)
+  # Sanity: changing a visible token does change them.
+  moved = dict(batch, ref_uv=np.where(occluded, batch['ref_uv'], batch['ref_uv'][..., ::-1]))
+  assert np.abs(evaluate(params, moved)[0]['heatmap'] - before['heatmap']).max() > 1e-3
+
+
+def test_fully_masked_attention_rows_give_zeros_and_finite_gradients():
+  rng = np.random.default_rng(0)
+  q, k, v = (jnp.asarray(rng.normal(size=(3, 5, 2, 4)), jnp.float32) for _ in range(3))
+  mask = jnp.array([[True] * 5, [False] * 5, [True, False, False, True, False]])
+  out = masked_attention(q, k, v, mask)
+  np.testing.assert_array_equal(out[1], 0.0)
+  grads = jax.grad(lambda q, k, v: jnp.sum(masked_attention(q, k, v, mask) ** 2), argnums=(0, 1, 2))(q, k, v)
+  assert all(np.all(np.isfinite(g)) for g in grads)
+  # Masked keys have exactly zero weight: their values never reach the output.
+  v_changed = v.at[2, 1].set(1e6).at[2, 4].set(-1e6)
+  np.testing.assert_array_equal(masked_attention(q, k, v_changed, mask)[2], out[2])
+
+
+def _rotation_error(encode, turns=1):
+  """max |f(rot90^turns I) - rot90^turns f(I)| / max |f(I)| for an encoder f on two 64 x 64 images."""
+  images = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+  features = encode(images)
+  rotated = encode(np.rot90(images, turns, axes=(1, 2)).copy())
+  expected = jnp.rot90(features, turns, axes=(1, 2))
+  return float(jnp.max(jnp.abs(rotated - expected)) / jnp.max(jnp.abs(features)))
+
+
+def _tiny_encoder(rotations):
+  """The tiny config's encoder with C_n = `rotations`, initialised, as a jitted function of images."""
+  model = load_config('configs/tiny.py', {'model.rotations': rotations}).model
+  encoder = Encoder(model.dim, rotations, model.stem_fields, tuple(model.stage_fields),
+                    tuple(model.stage_strides), model.blocks_per_stage)
+  params = jax.jit(encoder.init)(jax.random.key(0), np.zeros((1, 64, 64, 3), np.uint8))
+  return jax.jit(lambda images: encoder.apply(params, images))
+
+
+def test_c4_encoder_is_rotation_invariant_to_float32_rounding(tiny):
+  config, model, params, _, _ = tiny
+  assert config.model.rotations == 4
+  encode = jax.jit(lambda images: model.apply({'params': params}, images, method=MixRI.encode))
+  assert encode(np.zeros((1, 64, 64, 3), np.uint8)).shape == (1, 8, 8, config.model.dim)
+  for turns in (1, 2, 3):
+    assert _rotation_error(encode, turns) < 1e-4
+
+
+def test_c8_encoder_is_exact_for_90_degrees():
+  # C8's orientation r uses rot90^(r // 2) of one of two base filters: the C4 subgroup acts exactly, so a
+  # 90 degree rotation of the image only reorders float32 sums, as for C4 (observed ~1e-6).
+  assert _rotation_error(_tiny_encoder(8)) < 1e-4
+
+
+def test_plain_convolutions_are_not_rotation_invariant():
+  # The control: the same check detects an encoder without equivariance (rotations = 0), error ~0.9.
+  assert _rotation_error(_tiny_encoder(0)) > 0.1
+
+
+def test_c8_filter_bank_45_degree_steps():
+  kernel = jnp.asarray(np.random.default_rng(0).normal(size=(3, 3, 2, 5)), jnp.float32)
+  bank = rotated_filters(kernel, 8)
+  for r in range(6):
+    np.testing.assert_array_equal(bank[r + 2], jnp.rot90(bank[r], axes=(0, 1)))
+  # The 45 degree step is a bilinear resampling of the k x k grid: for a smooth filter it matches the
+  # continuous rotation to about 20% (0.19 at k = 3 and k = 6, the stem); corner taps rotate out of the
+  # grid. This, not float rounding, bounds C8's equivariance to 45 degree rotations.
+  for size in (3, 6):
+    centre = (size - 1) / 2
+    y, x = np.mgrid[0:size, 0:size] - centre
+
+    def blob(theta):
+      c, s = np.cos(theta), np.sin(theta)
+      u, v = c * x - s * y, s * x + c * y
+      return np.exp(-(u - 0.3 * centre) ** 2 / (2 * (0.2 * size) ** 2) - v ** 2 / (2 * (0.12 * size) ** 2))
+
+    rotated = rotated_filters(jnp.asarray(blob(0.0), jnp.float32)[:, :, None], 8)[1, :, :, 0]
+    assert np.linalg.norm(rotated - blob(np.pi / 4)) / np.linalg.norm(blob(0.0)) < 0.25
+
+
+def test_overfits_one_tiny_batch():
+  # The tiny batch (64 px, 4 references, 32 points) with mostly visible points; D = 64 rather than the
+  # tiny config's 32: at D = 32 the network fits more slowly and a few points keep a wrong heatmap mode
+  # for more than 100 steps (L_loc / 4 to / 15 over init seeds), at D = 64 it is / 14 to / 90.
+  config = load_config('configs/tiny.py', {'model.dim': 64, 'model.num_heads': 4})
+  batch = random_batch(config, batch_size=2, occluded_fraction=0.1)
+  model = MixRI(config.model)
+  params = _init(config, batch)
+  optimiser = optax.adam(1e-3)
+
+  @jax.jit
+  def step(params, opt_state):
+    def loss_fn(params):
+      outputs = model.apply({'params': params}, *[batch[k] for k in INPUTS])
+      return mixri_loss(outputs, batch, config.loss, config.image_size)
+    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = optimiser.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, metrics
+
+  opt_state = optimiser.init(params)
+  history = []
+  for _ in range(100):
+    params, opt_state, metrics = step(params, opt_state)
+    history.append(float(metrics['loss_loc']))
+  assert step._cache_size() == 1
+  assert history[-1] <= history[0] / 10, history[::10]
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs(tiny):
+  config, _, params, batch, evaluate = tiny
+  bf16 = load_config('configs/tiny.py', {'model.dtype': 'bfloat16'})
+  model = MixRI(bf16.model)
+  assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(summary.param_shapes(bf16)))
+  outputs = jax.jit(model.apply)({'params': params}, *[batch[k] for k in INPUTS])
+  reference = evaluate(params, batch)[0]
+  assert all(value.dtype == jnp.float32 for value in outputs.values())
+  # Same parameters, bfloat16 arithmetic: the similarity maps agree to bfloat16's ~3 significant digits.
+  np.testing.assert_allclose(outputs['heatmap'], reference['heatmap'], atol=0.1)
