@@ -24,9 +24,9 @@ import tempfile
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
-from mixri_jax.datasets import cnos
+from mixri_jax.datasets import bop, cnos
 from mixri_jax.datasets.records import (FormatError, Instance, Scene, atomic_write, decode_image, encode_image,
-                                        iter_tar_samples, load_json, mask_box, parse_json, require,
+                                        iter_tar_samples, load_json, parse_json, require,
                                         write_tar_samples)
 from mixri_jax.geometry.rotations import make_pose
 
@@ -57,10 +57,7 @@ def encode_scene(scene, rgb_extension='.jpg'):
     gt.append({'obj_id': int(instance.obj_id),
                'cam_R_m2c': np.asarray(instance.T_m2c)[:3, :3].reshape(9).tolist(),
                'cam_t_m2c': (np.asarray(instance.T_m2c)[:3, 3] / MM).tolist()})
-    px_all, px_visib = int(instance.mask.sum()), int(instance.mask_visib.sum())
-    gt_info.append({'bbox_obj': list(mask_box(instance.mask)), 'bbox_visib': list(mask_box(instance.mask_visib)),
-                    'px_count_all': px_all, 'px_count_valid': int((instance.mask & (scene.depth > 0)).sum()),
-                    'px_count_visib': px_visib, 'visib_fract': px_visib / px_all if px_all else 0.0})
+    gt_info.append(bop.gt_info(instance.mask, instance.mask_visib, scene.depth > 0))
     masks[str(index)] = cnos.rle_encode(instance.mask)
     masks_visib[str(index)] = cnos.rle_encode(instance.mask_visib)
 
