@@ -161,3 +161,17 @@ def test_mesh_errors_name_the_file(tmp_path):
   with pytest.warns(UserWarning, match='flat colour'):
     mesh = load_mesh(plain)
   assert mesh.vertex_colors is not None
+
+
+def test_textured_mesh_covering_many_pixels():
+  """More hits than cv2.remap's 32767-row limit on its maps (a near textured object at 640x480)."""
+  box = trimesh.creation.box((0.4, 0.4, 0.01))
+  texture = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+  uv = (box.vertices[:, :2] / 0.4 + 0.5).astype(np.float32)
+  mesh = Mesh(box.vertices.astype(np.float32), box.faces, uv=uv, texture=texture)
+  K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+  pose = np.eye(4)
+  pose[2, 3] = 0.5
+  out = render_scene([mesh], pose[None], K, 480, 640)
+  assert (out.instance == 0).sum() > 40000
+  assert out.rgb[out.instance == 0].std() > 10  # textured, not flat

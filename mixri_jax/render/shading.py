@@ -66,6 +66,9 @@ def face_attributes(mesh: Mesh) -> FaceAttributes:
   return attributes
 
 
+_REMAP_ROW = 1024
+
+
 def albedo(mesh: Mesh, face: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.ndarray:
   """Surface colour of `mesh` at hits: face [N] indices, barycentric coordinates b1, b2 [N] (weights of
   corners 1 and 2). Returns [N, 3] float32, 0-255.
@@ -83,10 +86,16 @@ def albedo(mesh: Mesh, face: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.n
   uv = values % 1.0
   height, width = mesh.texture.shape[:2]
   # Texel (r, c) covers uv [c, c + 1] / W x [1 - (r + 1) / H, 1 - r / H] (v grows upwards).
-  x = np.ascontiguousarray(uv[:, 0:1] * width - 0.5)
-  y = np.ascontiguousarray((1 - uv[:, 1:2]) * height - 0.5)
-  sampled = cv2.remap(mesh.texture, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-  return sampled.reshape(-1, 3).astype(np.float32)
+  # cv2.remap refuses maps of 32767 rows or more: lay the N lookups out as rows of _REMAP_ROW.
+  count = len(uv)
+  rows = -(-count // _REMAP_ROW)
+  x = np.zeros(rows * _REMAP_ROW, np.float32)
+  y = np.zeros(rows * _REMAP_ROW, np.float32)
+  x[:count] = uv[:, 0] * width - 0.5
+  y[:count] = (1 - uv[:, 1]) * height - 0.5
+  sampled = cv2.remap(mesh.texture, x.reshape(rows, _REMAP_ROW), y.reshape(rows, _REMAP_ROW), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_WRAP)
+  return sampled.reshape(-1, 3)[:count].astype(np.float32)
 
 
 def lambert(albedo_rgb: np.ndarray, normals: np.ndarray, light: Light) -> np.ndarray:
