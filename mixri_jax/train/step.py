@@ -1,0 +1,69 @@
+"""One pure training step and one pure validation step, and their jitted, sharded forms.
+
+The step only maps (state, global batch) to (next state, metrics): no logging, no host callbacks, no NaN checks
+(those live in the loop, outside jit), so the same function runs on one CPU or on every device of every host.
+"""
+from typing import Callable
+
+import jax
+import ml_collections
+import optax
+from jax.sharding import Mesh
+
+from mixri_jax.losses import mixri_loss
+from mixri_jax.train.distributed import data_sharded, replicated
+from mixri_jax.train.state import TrainState
+
+# loss_fn(params, batch, rng) -> (scalar loss, {name: scalar}): the only thing the step knows about the model.
+LossFn = Callable[..., tuple[jax.Array, dict]]
+
+
+def mixri_loss_fn(model, config: ml_collections.ConfigDict) -> LossFn:
+  """The paper's objective (SPEC 6) as a LossFn: MixRI's forward pass on the batch, then `mixri_loss`."""
+
+  def loss_fn(params, batch, rng):
+    del rng  # MixRI's forward pass draws no random numbers (no dropout); the augmentations are the loader's
+    outputs = model.apply({'params': params}, batch['query'], batch['refs'], batch['ref_uv'], batch['ref_occ'])
+    return mixri_loss(outputs, batch, config.loss, config.image_size)
+
+  return loss_fn
+
+
+def train_step(state: TrainState, batch: dict, *, loss_fn: LossFn, optimizer: optax.GradientTransformation,
+               schedule: optax.Schedule) -> tuple[TrainState, dict]:
+  """One AdamW update on the global batch.
+
+  Returns the next state and the metrics of this update: the loss and its terms on `batch` (before the update),
+  `grad_norm` (global L2 norm of the gradients, before clipping) and the `learning_rate` applied.
+  """
+  step_rng = jax.random.fold_in(state.rng, state.step)
+  (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, step_rng)
+  updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  metrics = {**terms, 'loss': loss, 'grad_norm': optax.tree.norm(grads),
+             'learning_rate': schedule(state.step)}
+  return TrainState(state.step + 1, params, opt_state, state.rng), metrics
+
+
+def eval_step(params, batch: dict, *, loss_fn: LossFn) -> dict:
+  """The loss and its terms on `batch` without updating anything (validation)."""
+  loss, terms = loss_fn(params, batch, jax.random.PRNGKey(0))
+  return {**terms, 'loss': loss}
+
+
+def jit_train_step(mesh: Mesh, loss_fn: LossFn, optimizer: optax.GradientTransformation,
+                   schedule: optax.Schedule):
+  """`train_step` jitted over `mesh`: state replicated and donated, batch sharded on 'data', metrics replicated.
+
+  Only the inputs and outputs carry shardings; XLA's partitioner propagates them through the model and inserts
+  the all-reduce of the gradients, which is what makes the result independent of the device count.
+  """
+  step = lambda state, batch: train_step(state, batch, loss_fn=loss_fn, optimizer=optimizer, schedule=schedule)
+  return jax.jit(step, in_shardings=(replicated(mesh), data_sharded(mesh)),
+                 out_shardings=(replicated(mesh), replicated(mesh)), donate_argnums=0)
+
+
+def jit_eval_step(mesh: Mesh, loss_fn: LossFn):
+  """`eval_step` jitted over `mesh`: params replicated (not donated), batch sharded on 'data'."""
+  step = lambda params, batch: eval_step(params, batch, loss_fn=loss_fn)
+  return jax.jit(step, in_shardings=(replicated(mesh), data_sharded(mesh)), out_shardings=replicated(mesh))

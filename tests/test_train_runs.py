@@ -1,0 +1,132 @@
+"""The tiny config trained end to end by train.py in subprocesses: learning, data parallelism over devices and
+processes, exact resume after SIGKILL, and fallback from a truncated checkpoint.
+
+Every run shares one persistent compilation cache, so runs of the same program after the first load it instead
+of compiling it, and `jax_disable_most_optimizations` keeps the first compilations short. Both only change how
+fast the numbers come, not which numbers: every run here compares against the one reference run.
+"""
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS, EVERY = 48, 16  # checkpoints and validation at 16, 32, 48
+FLAGS = ['--config', os.path.join(ROOT, 'configs', 'tiny.py'), f'--config.total_steps={STEPS}',
+         f'--config.checkpoint_every={EVERY}', '--config.keep_checkpoints=3', '--config.log_every=1',
+         f'--config.eval_every={EVERY}', '--config.optim.schedule=constant']
+SHORT = ['--config.total_steps=5']  # the constant schedule makes these 5 steps a prefix of the reference's
+
+
+@pytest.fixture(scope='module')
+def cache(tmp_path_factory):
+  return str(tmp_path_factory.mktemp('jax_cache'))
+
+
+def _env(cache, devices=1):
+  env = {k: v for k, v in os.environ.items() if not k.startswith(('JAX_', 'XLA_', 'SLURM_', 'OMPI_'))}
+  env.update(JAX_PLATFORMS='cpu', JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
+             JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0', JAX_DISABLE_MOST_OPTIMIZATIONS='1',
+             XLA_FLAGS=f'--xla_force_host_platform_device_count={devices}')
+  return env
+
+
+def _command(workdir, *extra):
+  return [sys.executable, os.path.join(ROOT, 'train.py'), f'--workdir={workdir}', *FLAGS, *extra]
+
+
+def _train(workdir, cache, *extra, devices=1):
+  """Runs train.py to the end; returns its stderr (absl logs there)."""
+  done = subprocess.run(_command(workdir, *extra), env=_env(cache, devices), cwd=ROOT, capture_output=True,
+                        text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-4000:]
+  return done.stderr
+
+
+def _records(workdir):
+  with open(os.path.join(workdir, 'metrics.jsonl')) as f:
+    return [json.loads(line) for line in f]
+
+
+def _losses(workdir):
+  return [r['loss'] for r in _records(workdir) if 'loss' in r]
+
+
+@pytest.fixture(scope='module')
+def reference(tmp_path_factory, cache):
+  """One uninterrupted single-process, single-device run of STEPS steps: (workdir, per-step losses)."""
+  workdir = str(tmp_path_factory.mktemp('reference'))
+  _train(workdir, cache)
+  return workdir, _losses(workdir)
+
+
+def test_tiny_trains_end_to_end_and_its_loss_falls(reference):
+  workdir, losses = reference
+  records = _records(workdir)
+  assert [r['step'] for r in records] == list(range(1, STEPS + 1))
+  for name in ('loss', 'loss_occ', 'loss_loc', 'grad_norm', 'learning_rate', 'steps_per_s', 'samples_per_s'):
+    assert all(np.isfinite(r[name]) for r in records), name
+  assert sorted(int(d) for d in os.listdir(os.path.join(workdir, 'checkpoints')) if d.isdigit()) == [16, 32, 48]
+  # Learning, measured where batch-to-batch noise cannot fake it: the validation loss (the same held-out
+  # batches each time) falls at every evaluation, and so does the mean training loss.
+  validation = [r['val_loss'] for r in records if 'val_loss' in r]
+  assert len(validation) == 3 and validation[0] > validation[1] > validation[2], validation
+  assert np.mean(losses[-EVERY:]) < np.mean(losses[:EVERY]), losses
+
+
+def test_four_devices_give_the_losses_of_one(reference, cache, tmp_path):
+  _train(str(tmp_path), cache, *SHORT, devices=4)
+  np.testing.assert_allclose(_losses(str(tmp_path)), reference[1][:5], rtol=1e-5)
+
+
+def test_two_processes_give_the_losses_of_one(reference, cache, tmp_path):
+  with socket.socket() as s:  # a free port for the coordinator
+    s.bind(('localhost', 0))
+    port = s.getsockname()[1]
+  workers = [subprocess.Popen(_command(str(tmp_path), *SHORT, f'--config.distributed.coordinator_address=localhost:'
+                                       f'{port}', '--config.distributed.num_processes=2',
+                                       f'--config.distributed.process_id={i}'),
+                              env=_env(cache), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+  errors = [worker.communicate(timeout=600)[1] for worker in workers]
+  assert [worker.returncode for worker in workers] == [0, 0], errors[0][-3000:] + errors[1][-3000:]
+  np.testing.assert_allclose(_losses(str(tmp_path)), reference[1][:5], rtol=1e-5)
+
+
+def test_a_killed_run_restarted_ends_as_if_never_stopped(reference, cache, tmp_path):
+  workdir = str(tmp_path)
+  run = subprocess.Popen(_command(workdir), env=_env(cache), cwd=ROOT, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+  metrics = os.path.join(workdir, 'metrics.jsonl')
+  # Killed once checkpoint 16 is complete and step 17 logged: the steps after 16 are lost and must be redone.
+  while run.poll() is None:
+    if os.path.isdir(os.path.join(workdir, 'checkpoints', str(EVERY))) and os.path.exists(metrics) and \
+        any(json.loads(line)['step'] > EVERY for line in open(metrics)):
+      os.kill(run.pid, signal.SIGKILL)
+      break
+    time.sleep(0.01)
+  assert run.wait() == -signal.SIGKILL, 'the run ended before it could be killed'
+  log = _train(workdir, cache)
+  assert f'resuming from step {EVERY}' in log
+  assert _losses(workdir) == reference[1]  # bitwise
+
+
+@pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
+def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(reference, cache, tmp_path):
+  workdir = str(tmp_path / 'run')
+  shutil.copytree(reference[0], workdir)
+  for root, _, files in os.walk(os.path.join(workdir, 'checkpoints', str(STEPS), 'state')):
+    for name in files:
+      path = os.path.join(root, name)
+      os.truncate(path, os.path.getsize(path) // 2)
+  log = _train(workdir, cache)
+  assert f'checkpoint {STEPS}' in log and 'cannot be restored' in log and f'resuming from step {STEPS - EVERY}' in log
+  assert _losses(workdir) == reference[1]
+  assert os.path.isdir(os.path.join(workdir, 'checkpoints_unreadable', str(STEPS)))

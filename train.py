@@ -1,0 +1,34 @@
+"""Trains MixRI: `python train.py --config configs/NAME.py --workdir DIR [--config.field=value ...]`.
+
+Started again with the same workdir, a run resumes from its newest checkpoint. Several processes: see
+docs/TRAINING.md.
+"""
+import logging as std_logging
+import os
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from mixri_jax.train.loop import train_and_evaluate
+
+_CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string('workdir', None, 'Directory for checkpoints, metrics.jsonl and config.json.')
+flags.mark_flags_as_required(['config', 'workdir'])
+_ORBAX = f'{os.sep}orbax{os.sep}'
+
+
+def _quiet_orbax(record: std_logging.LogRecord) -> bool:
+  """Orbax narrates every save at INFO, burying the progress bar; its warnings and errors still show."""
+  return record.levelno >= std_logging.WARNING or _ORBAX not in record.pathname
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+  logging.get_absl_handler().addFilter(_quiet_orbax)
+  train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+
+
+if __name__ == '__main__':
+  app.run(main)
