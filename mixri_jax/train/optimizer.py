@@ -21,15 +21,13 @@ def learning_rate_schedule(optim: ml_collections.ConfigDict, total_steps: int) -
 
   def schedule(step):
     step = jnp.asarray(step, jnp.float32)
-    ramp = jnp.minimum(1.0, (step + 1.0) / warmup) if warmup > 0 else 1.0
+    rate = peak * jnp.minimum(1.0, (step + 1.0) / warmup) if warmup > 0 else jnp.full((), peak)
+    if optim.schedule == 'constant':
+      return rate
     progress = jnp.clip((step - warmup) / decay_steps, 0.0, 1.0)
     if optim.schedule == 'cosine':
-      decay = 0.5 * (1.0 + jnp.cos(math.pi * progress))
-    elif optim.schedule == 'linear':
-      decay = 1.0 - progress
-    else:
-      decay = 1.0
-    return peak * ramp * decay
+      return rate * 0.5 * (1.0 + jnp.cos(math.pi * progress))
+    return rate * (1.0 - progress)
 
   return schedule
 
