@@ -14,7 +14,8 @@ test range is the stand-in: its references are rendered and corresponded as eval
 - `objects_per_s_batch_B`: detections per second of the forward pass at batch B (B = 1 and --batch);
 - `onboarding_s`: a new object's S = config.eval.num_refs references rendered directly (FPS on the 162
   icosphere directions, no bank) and their correspondences (SPEC 2, 3).
-`load_average` says how busy the machine was. The last line printed is one JSON object.
+Each figure has a `cpu_` twin: the process's CPU time (all threads), which is what to compare on a machine
+shared with other jobs; `load_average` says how busy it was. The last line printed is one JSON object.
 """
 import json
 import os
@@ -46,15 +47,24 @@ _REPEATS = flags.DEFINE_integer('repeats', 3, 'Timed runs of each figure, after 
 flags.mark_flags_as_required(['config'])
 
 
-def median_seconds(fn, repeats: int) -> float:
-  """Median wall time of fn() (which blocks until its result is ready) over `repeats` runs after a first one."""
+def median_seconds(fn, repeats: int) -> tuple[float, float]:
+  """Median wall and process-CPU seconds of fn() (which blocks until its result is ready) over `repeats` runs
+  after a first one. CPU time adds up every thread: on a machine shared with other jobs it is the figure to
+  compare, wall time is what a user waits."""
   fn()
-  times = []
+  walls, cpus = [], []
   for _ in range(repeats):
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     fn()
-    times.append(time.perf_counter() - start)
-  return statistics.median(times)
+    walls.append(time.perf_counter() - wall)
+    cpus.append(time.process_time() - cpu)
+  return statistics.median(walls), statistics.median(cpus)
+
+
+def record(result: dict, name: str, seconds: tuple[float, float], scale: float = 1e3, digits: int = 1):
+  """result[name] = wall time and result['cpu_' + name] = CPU time, both times `scale` (ms by default)."""
+  result[name] = round(scale * seconds[0], digits)
+  result['cpu_' + name] = round(scale * seconds[1], digits)
 
 
 def onboard(mesh, config, num_refs: int, seed: int):
@@ -94,7 +104,7 @@ def main(argv):
   result = {'config': config_flags.get_config_filename(flags.FLAGS['config']), 'device': jax.devices()[0].device_kind,
             'image_size': config.image_size, 'num_points': config.num_points, 'batch': _BATCH.value}
   onboarding = median_seconds(lambda: onboard(mesh, config, config.eval.num_refs, config.seed), _REPEATS.value)
-  result[f'onboarding_s_S{config.eval.num_refs}'] = round(onboarding, 4)
+  record(result, f'onboarding_s_S{config.eval.num_refs}', onboarding, scale=1.0, digits=4)
   for num_refs in (int(s) for s in _NUM_REFS.value):
     views, points, ref_uv, ref_occ = onboard(mesh, config, num_refs, config.seed)
     crop, uv, occ = pnp_inputs(bank, points, config, rng)
@@ -103,14 +113,15 @@ def main(argv):
                 np.repeat(ref_uv[None], batch, 0), np.repeat(ref_occ[None], batch, 0))
       compiled = forward.lower(params, *inputs).compile()
       seconds = median_seconds(lambda: jax.block_until_ready(compiled(params, *inputs)), _REPEATS.value)
-      result[f'objects_per_s_batch{batch}_S{num_refs}'] = round(batch / seconds, 3)
+      result[f'objects_per_s_batch{batch}_S{num_refs}'] = round(batch / seconds[0], 3)
+      result[f'cpu_s_per_object_batch{batch}_S{num_refs}'] = round(seconds[1] / batch, 3)
       if batch == 1:
-        result[f'network_ms_S{num_refs}'] = round(1e3 * seconds, 1)
-        result[f'network_gflops_per_s_S{num_refs}'] = round(compiled.cost_analysis()['flops'] / seconds / 1e9, 1)
+        record(result, f'network_ms_S{num_refs}', seconds)
+        result[f'network_gflop_S{num_refs}'] = round(compiled.cost_analysis()['flops'] / 1e9, 3)
     ref_features = median_seconds(lambda: jax.block_until_ready(encode(params, views.rgb)), _REPEATS.value)
-    result[f'ref_features_ms_S{num_refs}'] = round(1e3 * ref_features, 1)
+    record(result, f'ref_features_ms_S{num_refs}', ref_features)
     pnp = median_seconds(lambda: estimate_pose(points, uv, occ, crop.K_crop, 1.0, config.eval, 0), _REPEATS.value)
-    result[f'pnp_ms_S{num_refs}'] = round(1e3 * pnp, 2)
+    record(result, f'pnp_ms_S{num_refs}', pnp, digits=2)
   result['load_average'] = round(os.getloadavg()[0], 1)
   print(json.dumps(result))
 

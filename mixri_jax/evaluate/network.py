@@ -45,8 +45,9 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   abstract = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device),
                           jax.eval_shape(lambda: init_params(model, config)))
+  item = {'params': abstract}
   restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-      item={'params': abstract}, partial_restore=True)))
+      item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True)))
   logging.info('restored the params of step %d from %s', step, directory)
   return restored.state['params'], step
 

@@ -125,10 +125,12 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
   for obj_id in tqdm(sorted({d.obj_id for d in all_detections}), desc='onboarding', disable=not progress):
     objects[obj_id] = onboard(obj_id, dataset_dir, config, network)
   onboarding_s = time.perf_counter() - start
-  rng = np.random.default_rng(config.seed)
+  noise_rng = np.random.default_rng([config.seed, 1])
   drawn = set()
   if vis_dir:
-    drawn = set(rng.choice(len(all_detections), size=min(c.vis_count, len(all_detections)), replace=False).tolist())
+    picks = np.random.default_rng([config.seed, 2]).choice(
+        len(all_detections), size=min(c.vis_count, len(all_detections)), replace=False)
+    drawn = set(picks.tolist())
 
   rows, failed, times, scenes = [], 0, [], {}
   for (scene_id, im_id), indexed in tqdm(sorted(by_image.items()), desc='images', disable=not progress):
@@ -148,14 +150,8 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
     start = time.perf_counter()
     crops = [crop_query(image, K, d.box, mask, config.image_size, config.data.crop_scale,
                         config.data.mask_background) for d, mask in zip(image_detections, masks)]
-    if c.method == 'network':
-      estimates = methods.network_estimates(network, objects, image_detections, crops, config, indices)
-    elif c.method == 'oracle':
-      def truth(i, points):
-        return _oracle_truth(points, gt_poses[i], crops[i], depth, config, rng)
-      estimates = methods.oracle_estimates(network, objects, image_detections, crops, truth, config, indices)
-    else:
-      estimates = methods.retrieval_estimates(network, objects, image_detections, crops, config)
+    estimates = _estimates(config, network, objects, image_detections, crops, indices, gt_poses, depth,
+                           noise_rng)
     elapsed = time.perf_counter() - start
     times.append(elapsed)
 
@@ -177,6 +173,19 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
                  'seconds_per_image': float(np.mean(times)) if times else 0.0, 'checkpoint_step': step,
                  'onboarding_s_per_object': onboarding_s / max(len(objects), 1)})
   return scores
+
+
+def _estimates(config, network, objects, detections, crops, seeds, gt_poses, depth, noise_rng):
+  """config.eval.method over the crops of one image: [methods.Estimate], one per detection."""
+  method = config.eval.method
+  if method == 'network':
+    return methods.network_estimates(network, objects, detections, crops, config, seeds)
+  if method == 'retrieval':
+    return methods.retrieval_estimates(network, objects, detections, crops, config)
+
+  def truth(i, points):
+    return _oracle_truth(points, gt_poses[i], crops[i], depth, config, noise_rng)
+  return methods.oracle_estimates(network, objects, detections, crops, truth, config, seeds)
 
 
 def _oracle_truth(points, T_gt, crop, depth, config, rng):
