@@ -14,7 +14,7 @@ import pytest
 from eval_bop_dataset import small_bop_dataset
 from mixri_jax.bop import csv_io
 from mixri_jax.config import load_config
-from mixri_jax.evaluate.network import Network, init_params
+from mixri_jax.evaluate.network import Network, init_params, restore_params
 from mixri_jax.evaluate.run import evaluate, format_scores
 from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints
@@ -99,6 +99,12 @@ def test_retrieval_baseline_poses_every_detection(dataset, network, tmp_path):
 def test_no_checkpoint_is_a_clear_error(dataset, tmp_path):
   with pytest.raises(FileNotFoundError, match='no checkpoint'):
     evaluate(load_config('configs/tiny.py'), str(tmp_path), dataset, 'gt', str(tmp_path / 'm_synth-test.csv'))
+
+
+def test_checkpoint_of_another_model_is_a_clear_error(workdir):
+  config = load_config('configs/tiny.py', {'model.dim': 16})
+  with pytest.raises(ValueError, match='do not fit config.model'):
+    restore_params(MixRI(config.model), config, workdir)
 
 
 def test_missing_model_stops_eval_py_with_one_line_naming_it(dataset, tmp_path):

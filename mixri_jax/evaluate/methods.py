@@ -41,7 +41,8 @@ def warm_up(network, count: int, config: ml_collections.ConfigDict) -> None:
     return
   size, num_refs, num_points = config.image_size, num_references(config), config.num_points
   crops = np.zeros((1, size, size, 3), np.uint8)
-  network.encode.prepare(count, crops)
+  if config.eval.references == 'retrieval' or config.eval.method == 'retrieval':
+    network.encode.prepare(count, crops)
   if config.eval.method == 'network':
     network.predict.prepare(count, crops, np.zeros((1, num_refs, size, size, 3), np.uint8),
                             np.zeros((1, num_refs, num_points, 2), np.float32),

@@ -33,7 +33,7 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   steps = []
   if os.path.isdir(directory):
     manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True),
-                                    item_names=('state', 'data'))
+                                    item_handlers={'state': ocp.PyTreeCheckpointHandler()})
     steps = manager.all_steps()
   if not steps:
     if config.eval.random_init:
@@ -45,11 +45,23 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   abstract = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device),
                           jax.eval_shape(lambda: init_params(model, config)))
+  saved = _shapes(manager.item_metadata(step)['state'].tree['params'])
+  expected = _shapes(abstract)
+  if saved != expected:
+    name = sorted(set(saved.items()) ^ set(expected.items()))[0][0]
+    raise ValueError(f'{directory}/{step}: its params do not fit config.model (is this the config it was trained '
+                     f'with?): {name} is {saved.get(name, "absent")} there, {expected.get(name, "absent")} here')
   item = {'params': abstract}
   restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
       item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True)))
   logging.info('restored the params of step %d from %s', step, directory)
   return restored.state['params'], step
+
+
+def _shapes(tree) -> dict:
+  """{'encoder/stem/kernel': shape, ...} of a tree of arrays or of orbax array metadata."""
+  return {'/'.join(str(getattr(k, 'key', k)) for k in path): tuple(leaf.shape)
+          for path, leaf in jax.tree.leaves_with_path(tree)}
 
 
 class Network:
