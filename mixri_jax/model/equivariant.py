@@ -72,10 +72,11 @@ def rotated_filters(kernel, rotations):
 
 
 def _conv(x, kernel, stride, padding, dtype):
-  """NHWC / HWIO convolution with symmetric integer padding, in the compute dtype."""
-  return jax.lax.conv_general_dilated(
-      x.astype(dtype), kernel.astype(dtype), (stride, stride), ((padding, padding), (padding, padding)),
-      dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+  """NHWC / HWIO convolution with symmetric integer padding, in the compute dtype, accumulated in float32."""
+  y = jax.lax.conv_general_dilated(x.astype(dtype), kernel.astype(dtype), (stride, stride),
+                                   ((padding, padding), (padding, padding)),
+                                   dimension_numbers=('NHWC', 'HWIO', 'NHWC'), preferred_element_type=jnp.float32)
+  return y.astype(dtype)
 
 
 def _field_bias(module, fields, order, dtype):
@@ -153,8 +154,9 @@ class FieldNorm(nn.Module):
     scale = self.param('scale', nn.initializers.ones, (fields,))
     bias = self.param('bias', nn.initializers.zeros, (fields,))
     x32 = x.astype(jnp.float32)
+    # One pass over the activations for both moments (this op is memory-bound on CPU).
     mean = jnp.mean(x32, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+    var = jnp.maximum(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) - jnp.square(mean), 0.0)
     y = (x32 - mean) * jax.lax.rsqrt(var + self.epsilon)
     y = y * jnp.repeat(scale, order) + jnp.repeat(bias, order)
     return y.astype(self.dtype)
