@@ -9,7 +9,7 @@ the same way. The query pose is then the reference pose with
 """
 import numpy as np
 
-from mixri_jax.geometry import camera
+from mixri_jax.geometry import camera, rotations
 
 
 def roll(angle: float) -> np.ndarray:
@@ -25,12 +25,10 @@ def align_z(direction: np.ndarray) -> np.ndarray:
   """The smallest rotation taking the optical axis (0, 0, 1) onto `direction` ([3], any norm). Returns [3, 3]."""
   d = direction / np.linalg.norm(direction)
   axis = np.cross([0.0, 0.0, 1.0], d)
-  sin, cos = np.linalg.norm(axis), d[2]
+  sin = np.linalg.norm(axis)
   if sin < 1e-12:
     return np.eye(3)
-  k = axis / sin
-  skew = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-  return np.eye(3) + sin * skew + (1 - cos) * skew @ skew
+  return rotations.axis_angle_to_matrix(axis / sin * np.arctan2(sin, d[2]))
 
 
 def pose_from_reference(T_ref: np.ndarray, K_ref_crop: np.ndarray, K_query_crop: np.ndarray, angle: float,

@@ -6,6 +6,8 @@ out-of-plane viewpoint, as GigaPose), and rotating a reference's map over a few 
 """
 import numpy as np
 
+from mixri_jax.geometry import camera
+
 
 def global_descriptors(feature_maps: np.ndarray) -> np.ndarray:
   """Mean-pooled, L2-normalised feature maps.
@@ -34,21 +36,15 @@ def rotate_feature_map(feature_map: np.ndarray, angle: float):
   """
   height, width = feature_map.shape[:2]
   centre = np.array([(width - 1) / 2, (height - 1) / 2])
-  rows, cols = np.mgrid[0:height, 0:width].astype(np.float64)
-  target = np.stack([cols, rows], axis=-1) - centre
+  target = camera.pixel_centres(height, width) - centre
   cos, sin = np.cos(angle), np.sin(angle)
   # The source of each target cell is A^-1 (u' - c) + c.
-  source_x = cos * target[..., 0] + sin * target[..., 1] + centre[0]
-  source_y = -sin * target[..., 0] + cos * target[..., 1] + centre[1]
-  valid = (source_x >= 0) & (source_x <= width - 1) & (source_y >= 0) & (source_y <= height - 1)
-  x0 = np.clip(np.floor(source_x).astype(np.int64), 0, max(width - 2, 0))
-  y0 = np.clip(np.floor(source_y).astype(np.int64), 0, max(height - 2, 0))
-  x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
-  wx = np.clip(source_x - x0, 0, 1)[..., None]
-  wy = np.clip(source_y - y0, 0, 1)[..., None]
-  top = feature_map[y0, x0] * (1 - wx) + feature_map[y0, x1] * wx
-  bottom = feature_map[y1, x0] * (1 - wx) + feature_map[y1, x1] * wx
-  rotated = (top * (1 - wy) + bottom * wy) * valid[..., None]
+  source = np.stack([cos * target[..., 0] + sin * target[..., 1],
+                     -sin * target[..., 0] + cos * target[..., 1]], axis=-1) + centre
+  inside = 1e-6  # rounding of cos and sin must not drop the border cells of an exact quarter turn
+  valid = ((source >= -inside) & (source <= (width - 1 + inside, height - 1 + inside))).all(axis=-1)
+  rotated = camera.bilinear_sample(feature_map, source.reshape(-1, 2)).reshape(feature_map.shape)
+  rotated *= valid[..., None]
   return rotated.astype(np.float32), valid
 
 

@@ -54,13 +54,23 @@ def select_references(network, objects: dict, detections, crops, config) -> list
   retrieved by global descriptor from the query crop."""
   if config.eval.references == 'fps':
     return [objects[d.obj_id].fps for d in detections]
-  query = descriptors.global_descriptors(network.encode(np.stack([crop.rgb for crop in crops])))
-  chosen = []
-  for d, descriptor in zip(detections, query):
-    obj = objects[d.obj_id]
-    anchor = int(descriptors.retrieve(descriptor[None], obj.descriptors)[0])
-    chosen.append(retrieved_references(obj, anchor, config))
-  return chosen
+  _, anchors, _ = retrieve_views(network, objects, detections, crops)
+  return [retrieved_references(objects[d.obj_id], anchor, config) for d, anchor in zip(detections, anchors)]
+
+
+def retrieve_views(network, objects: dict, detections, crops):
+  """The bank view of each detection's object most similar to its crop by global descriptor.
+
+  Returns the crops' feature maps [B, R/8, R/8, D], the views' bank indices [B] and their cosine similarities [B].
+  """
+  maps = network.encode(np.stack([crop.rgb for crop in crops]))
+  anchors, similarities = [], []
+  for d, descriptor in zip(detections, descriptors.global_descriptors(maps)):
+    bank = objects[d.obj_id].descriptors
+    anchor = int(descriptors.retrieve(descriptor[None], bank)[0])
+    anchors.append(anchor)
+    similarities.append(float(descriptor @ bank[anchor]))
+  return maps, anchors, similarities
 
 
 def _solve_all(references, uvs, occ_probs, detections, crops, config, seeds):
@@ -98,15 +108,10 @@ def retrieval_estimates(network, objects: dict, detections, crops, config) -> li
   """The baseline: the most similar bank view by global descriptor, the in-plane angle that best aligns its
   feature map with the query's, and the translation from the box (evaluate/baseline.py).
   Score: detection score x descriptor similarity (clipped at 0)."""
-  query_maps = network.encode(np.stack([crop.rgb for crop in crops]))
-  query = descriptors.global_descriptors(query_maps)
-  anchors, similarities, view_crops = [], [], []
-  for d, descriptor in zip(detections, query):
-    obj = objects[d.obj_id]
-    anchor = int(descriptors.retrieve(descriptor[None], obj.descriptors)[0])
-    anchors.append(anchor)
-    similarities.append(float(descriptor @ obj.descriptors[anchor]))
-    view_crops.append(reference_crop(obj.bank, anchor, config))
+  query_maps, anchors, similarities = retrieve_views(network, objects, detections, crops)
+  view_crops = [reference_crop(objects[d.obj_id].bank, anchor, config) for d, anchor in zip(detections, anchors)]
+  # Encoded again here rather than kept from onboarding: a bank's maps would take 130 MB per object at the
+  # paper's 224 px and D = 256, its descriptors take 166 kB.
   view_maps = network.encode(np.stack([view.rgb for view in view_crops]))
   estimates = []
   for i, d in enumerate(detections):
