@@ -39,21 +39,26 @@ def machine():
 
 
 def seconds_per_call(fn, *args, iters):
-  """Best of `iters` timed calls after one warm-up call (the least contended estimate on a shared machine)."""
+  """(best wall s, median wall s, median process CPU s) over `iters` calls after one warm-up call.
+
+  On a shared machine the best wall time is the least contended estimate, and the CPU time of this
+  process (all its threads) hardly depends on what else runs.
+  """
   jax.block_until_ready(fn(*args))
-  times = []
+  walls, cpus = [], []
   for _ in range(iters):
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     jax.block_until_ready(fn(*args))
-    times.append(time.perf_counter() - start)
-  return min(times), float(np.median(times))
+    walls.append(time.perf_counter() - wall)
+    cpus.append(time.process_time() - cpu)
+  return min(walls), float(np.median(walls)), float(np.median(cpus))
 
 
 def matmul_peak(iters=5):
-  """Achieved GFLOP/s of a jitted float32 2048 x 2048 matmul."""
+  """(GFLOP/s, GFLOP per CPU second) of a jitted float32 2048 x 2048 matmul."""
   a = jax.random.normal(jax.random.key(0), (2048, 2048), jnp.float32)
-  best, _ = seconds_per_call(jax.jit(lambda a: a @ a), a, iters=iters)
-  return 2 * 2048 ** 3 / best / 1e9
+  best, _, cpu = seconds_per_call(jax.jit(lambda a: a @ a), a, iters=iters)
+  return 2 * 2048 ** 3 / best / 1e9, 2 * 2048 ** 3 / cpu / 1e9
 
 
 def synthetic_batch(config, batch_size):
@@ -98,7 +103,7 @@ def main():
   config = load_config(args.config, overrides)
   load_before = os.getloadavg()[0]
 
-  peak_before = matmul_peak()
+  peak_before, peak_cpu_before = matmul_peak()
   model = MixRI(config.model)
   batch = {k: jnp.asarray(v) for k, v in synthetic_batch(config, args.batch).items()}
   inputs = [batch[k] for k in ('query', 'refs', 'ref_uv', 'ref_occ')]
@@ -108,12 +113,14 @@ def main():
   forward = jax.jit(model.apply).lower({'params': params}, *inputs).compile()
   compile_s = time.perf_counter() - start
   flops, peak_bytes = compiled_stats(forward)
-  best, median = seconds_per_call(forward, {'params': params}, *inputs, iters=args.iters)
+  best, median, cpu = seconds_per_call(forward, {'params': params}, *inputs, iters=args.iters)
   result = {
       'config': args.config, 'overrides': overrides, 'machine': machine(), 'batch': args.batch,
       'dtype': config.model.dtype, 'forward_ms_per_sample': 1e3 * best / args.batch,
       'forward_ms_per_sample_median': 1e3 * median / args.batch,
+      'forward_cpu_ms_per_sample': 1e3 * cpu / args.batch,
       'forward_gflop_per_sample': flops / args.batch / 1e9, 'gflops_per_s': flops / best / 1e9,
+      'gflop_per_cpu_s': flops / cpu / 1e9,
       'forward_peak_mib': peak_bytes / 2 ** 20, 'forward_compile_s': compile_s,
   }
 
@@ -132,15 +139,17 @@ def main():
     opt_state = optimiser.init(params)
     step = jax.jit(train_step).lower(params, opt_state, batch).compile()
     step_flops, step_bytes = compiled_stats(step)
-    step_best, _ = seconds_per_call(lambda: step(params, opt_state, batch), iters=args.iters)
+    step_best, _, step_cpu = seconds_per_call(lambda: step(params, opt_state, batch), iters=args.iters)
     result.update({'samples_per_s': args.batch / step_best, 's_per_sample_train': step_best / args.batch,
+                   'train_cpu_s_per_sample': step_cpu / args.batch,
                    'train_gflop_per_sample': step_flops / args.batch / 1e9,
                    'train_gflops_per_s': step_flops / step_best / 1e9, 'train_peak_mib': step_bytes / 2 ** 20})
 
-  peak_after = matmul_peak()
+  peak_after, peak_cpu_after = matmul_peak()
   result.update({
       'peak_gflops_per_s': max(peak_before, peak_after),
       'peak_gflops_per_s_before_after': [peak_before, peak_after],
+      'peak_gflop_per_cpu_s': max(peak_cpu_before, peak_cpu_after),
       'max_rss_mib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
       'load_average_before_after': [load_before, os.getloadavg()[0]],
   })

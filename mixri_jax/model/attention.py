@@ -24,10 +24,12 @@ def masked_attention(q, k, v, key_mask=None):
     # finfo.min minus any finite logit rounds back to finfo.min, so exp(.) of a masked key is exactly 0.
     logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
   weights = jax.nn.softmax(logits, axis=-1)
+  out = jnp.einsum('...hqk,...khd->...qhd', weights.astype(v.dtype), v, preferred_element_type=jnp.float32)
   if key_mask is not None:
-    weights = weights * jnp.any(mask, axis=-1, keepdims=True)
-  return jnp.einsum('...hqk,...khd->...qhd', weights.astype(v.dtype), v,
-                    preferred_element_type=jnp.float32).astype(v.dtype)
+    # Zero the rows without any key on the [Lq, H, dh] output rather than on the [H, Lq, Lk] weights: the
+    # same result with one attention-sized tensor less to store for the backward pass.
+    out = out * jnp.any(key_mask, axis=-1)[..., None, None, None]
+  return out.astype(v.dtype)
 
 
 class MultiHeadAttention(nn.Module):

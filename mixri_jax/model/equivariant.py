@@ -72,10 +72,18 @@ def rotated_filters(kernel, rotations):
 
 
 def _conv(x, kernel, stride, padding, dtype):
-  """NHWC / HWIO convolution with symmetric integer padding, in the compute dtype, accumulated in float32."""
-  y = jax.lax.conv_general_dilated(x.astype(dtype), kernel.astype(dtype), (stride, stride),
-                                   ((padding, padding), (padding, padding)),
-                                   dimension_numbers=('NHWC', 'HWIO', 'NHWC'), preferred_element_type=jnp.float32)
+  """NHWC / HWIO convolution with symmetric integer padding, in the compute dtype, accumulated in float32.
+
+  A 1x1 stride-1 conv is issued as a matmul over channels: the same sums, and XLA's CPU dot is faster than
+  its convolution there (2x in bfloat16, where the dot uses AMX).
+  """
+  x, kernel = x.astype(dtype), kernel.astype(dtype)
+  if kernel.shape[:2] == (1, 1) and stride == 1 and padding == 0:
+    y = jax.lax.dot_general(x, kernel[0, 0], (((3,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+  else:
+    y = jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((padding, padding), (padding, padding)),
+                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'),
+                                     preferred_element_type=jnp.float32)
   return y.astype(dtype)
 
 
