@@ -29,10 +29,10 @@ def get_config(arg=None):
   c.optim.schedule = 'cosine'
   c.optim.grad_clip_norm = 1.0
   c.batch_size = 8
-  c.total_steps = 3000
+  c.total_steps = 1200
   c.log_every = 25
-  c.checkpoint_every = 250
-  c.eval_every = 500
+  c.checkpoint_every = 100
+  c.eval_every = 200
   c.eval.num_refs = 8
   c.eval.ransac_reproj_px = 4.0
   return c
