@@ -46,7 +46,6 @@ class _PoisonedLoader:
     return (self.batch(step) for step in itertools.count(start_step))
 
 
-@pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
   monkeypatch.setattr(loop, 'MixRI', _PointModel)
   monkeypatch.setattr(loop, 'Loader', _PoisonedLoader)

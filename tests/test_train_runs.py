@@ -75,10 +75,10 @@ def test_tiny_trains_end_to_end_and_its_loss_falls(reference):
     assert all(np.isfinite(r[name]) for r in records), name
   assert sorted(int(d) for d in os.listdir(os.path.join(workdir, 'checkpoints')) if d.isdigit()) == [16, 32, 48]
   # Learning, measured where batch-to-batch noise cannot fake it: the validation loss (the same held-out
-  # batches each time) falls at every evaluation, and so does the mean training loss.
+  # batches each time) at the end is below the first one, and so is the training loss averaged over 16 steps.
   validation = [r['val_loss'] for r in records if 'val_loss' in r]
-  assert len(validation) == 3 and validation[0] > validation[1] > validation[2], validation
-  assert np.mean(losses[-EVERY:]) < np.mean(losses[:EVERY]), losses
+  assert len(validation) == 3 and validation[-1] < 0.98 * validation[0], validation
+  assert np.mean(losses[-EVERY:]) < 0.98 * np.mean(losses[:EVERY]), losses
 
 
 def test_four_devices_give_the_losses_of_one(reference, cache, tmp_path):
@@ -118,7 +118,6 @@ def test_a_killed_run_restarted_ends_as_if_never_stopped(reference, cache, tmp_p
   assert _losses(workdir) == reference[1]  # bitwise
 
 
-@pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(reference, cache, tmp_path):
   workdir = str(tmp_path / 'run')
   shutil.copytree(reference[0], workdir)

@@ -1,4 +1,5 @@
 """The trainer's parts that need no model: schedules, the optimiser, checkpoint fallback, metrics, process set-up."""
+import gc
 import logging
 import os
 
@@ -56,7 +57,8 @@ def _state(value):
                     opt_state=(jnp.zeros(3),), rng=jax.random.PRNGKey(value))
 
 
-# A failed read leaves orbax's per-array coroutines unawaited; that is orbax's noise, not a fault of the test.
+# A failed read leaves orbax's per-array coroutines unawaited (orbax's noise, not a fault under test); the tests
+# that make reads fail collect them before they end, so that the warning is filtered here and not elsewhere.
 @pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, caplog):
   manager = checkpoints.make_manager(str(tmp_path), keep=3)
@@ -77,6 +79,7 @@ def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, c
   checkpoints.save(manager, _state(6))  # the resumed run can save step 6 again
   manager.wait_until_finished()
   assert manager.all_steps() == [3, 6]
+  gc.collect()
 
 
 @pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
@@ -88,6 +91,7 @@ def test_no_readable_checkpoint_stops_instead_of_starting_over(tmp_path):
   with pytest.raises(RuntimeError, match='does the config match'):
     checkpoints.restore_latest(manager, other_shapes)
   assert manager.all_steps() == [3]
+  gc.collect()
 
 
 def test_metrics_of_a_resumed_run_replace_those_after_its_checkpoint(tmp_path):

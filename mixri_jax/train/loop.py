@@ -10,9 +10,8 @@ import jax
 import ml_collections
 import numpy as np
 from absl import logging
-from tqdm import tqdm
-
 from jax.experimental import multihost_utils
+from tqdm import tqdm
 
 from mixri_jax.datasets import embedded
 from mixri_jax.datasets.loader import Loader
@@ -29,6 +28,7 @@ class NonFiniteError(FloatingPointError):
 
 
 def _check_finite(step: int, metrics: dict, manager) -> None:
+  """Raises NonFiniteError, once pending saves are complete, unless step `step`'s loss and gradient are finite."""
   if np.isfinite(metrics['loss']) and np.isfinite(metrics['grad_norm']):
     return
   manager.wait_until_finished()
@@ -67,8 +67,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
   """Trains MixRI for `config.total_steps` steps of `config.batch_size` global samples; returns the last state.
 
   Writes WORKDIR/config.json, WORKDIR/metrics.jsonl (a record every `log_every` steps and at the end, with the
-  validation loss every `eval_every` steps) and WORKDIR/checkpoints (every `checkpoint_every` steps and at the end). Started again with the
-  same workdir, it resumes from the newest checkpoint and produces the same numbers as a run never stopped.
+  validation loss every `eval_every` steps) and WORKDIR/checkpoints (every `checkpoint_every` steps and at the
+  end). Started again with the same workdir, it resumes from the newest checkpoint and produces the same
+  numbers as a run never stopped (docs/TRAINING.md).
   Raises NonFiniteError when a step's loss or gradient is not finite.
   """
   distributed.initialize(config.distributed)
@@ -114,50 +115,50 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
   writer = MetricsWriter(workdir, start_step, enabled=is_main)
   train_loader, val_loader = _loaders(config)
   eval_step = jit_eval_step(mesh, loss_fn)
-  with contextlib.closing(train_loader.iterate(next_batch)) as batches, \
-      tqdm(total=total, initial=start_step, unit='step', disable=not is_main, dynamic_ncols=True) as bar:
+  with contextlib.closing(train_loader.iterate(next_batch)) as batches:
     batch = distributed.global_batch(next(batches), mesh)
-    # Compiled ahead of the loop, so that the first logged rates measure training and not compilation.
+    # Compiled ahead of the loop, so that the first logged rates and the bar's ETA measure training only.
     compile_start = time.perf_counter()
     train_step = jit_train_step(mesh, loss_fn, optimizer, schedule).lower(state, batch).compile()
     logging.info('train step compiled in %.1f s', time.perf_counter() - compile_start)
-    # Steps are dispatched one ahead of their checks: step t's metrics are fetched (and checked) once step t + 1
-    # is queued, so the host never leaves the device idle waiting on a scalar.
-    pending, clock, clock_steps = None, time.perf_counter(), 0
+    with tqdm(total=total, initial=start_step, unit='step', disable=not is_main, dynamic_ncols=True) as bar:
+      # Steps are dispatched one ahead of their checks: step t's metrics are fetched (and checked) once step t + 1
+      # is queued, so the host never leaves the device idle waiting on a scalar.
+      pending, clock, clock_steps = None, time.perf_counter(), 0
 
-    def finish(step, metrics) -> dict:
-      """Checks step `step`'s metrics; returns its record, empty unless the step is a logging step."""
-      nonlocal clock, clock_steps
-      metrics = {name: float(value) for name, value in jax.device_get(metrics).items()}
-      _check_finite(step, metrics, manager)
-      bar.update(1)
-      clock_steps += 1
-      if step % config.log_every and step != total:
-        return {}
-      rate = clock_steps / (time.perf_counter() - clock)
-      bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['learning_rate']:.2e}")
-      clock, clock_steps = time.perf_counter(), 0
-      return {**metrics, 'steps_per_s': rate, 'samples_per_s': rate * config.batch_size}
+      def finish(step, metrics) -> dict:
+        """Checks step `step`'s metrics; returns its record, empty unless the step is a logging step."""
+        nonlocal clock, clock_steps
+        metrics = {name: float(value) for name, value in jax.device_get(metrics).items()}
+        _check_finite(step, metrics, manager)
+        bar.update(1)
+        clock_steps += 1
+        if step % config.log_every and step != total:
+          return {}
+        rate = clock_steps / (time.perf_counter() - clock)
+        bar.set_postfix(loss=f"{metrics['loss']:.4f}", lr=f"{metrics['learning_rate']:.2e}")
+        clock, clock_steps = time.perf_counter(), 0
+        return {**metrics, 'steps_per_s': rate, 'samples_per_s': rate * config.batch_size}
 
-    for step in range(start_step + 1, total + 1):
-      if step > start_step + 1:
-        batch = distributed.global_batch(next(batches), mesh)
-      state, metrics = train_step(state, batch)
-      if pending is not None:
-        writer.write(pending[0], finish(*pending))
-      pending = (step, metrics)
-      evaluate = step % config.eval_every == 0
-      save = step % config.checkpoint_every == 0 or step == total
-      if evaluate or save:  # the state about to be used has to be known good first
-        record = finish(*pending)
-        pending = None
-        paused = time.perf_counter()
-        if evaluate:
-          scores = validate(eval_step, state.params, val_loader, config.eval_batches, mesh)
-          logging.info('step %d: %s', step, json.dumps(scores))
-          record.update(scores)
-        writer.write(step, record)
-        if save:
-          checkpoints.save(manager, state)
-        clock += time.perf_counter() - paused  # evaluation and saving are not training time
+      for step in range(start_step + 1, total + 1):
+        if step > start_step + 1:
+          batch = distributed.global_batch(next(batches), mesh)
+        state, metrics = train_step(state, batch)
+        if pending is not None:
+          writer.write(pending[0], finish(*pending))
+        pending = (step, metrics)
+        evaluate = step % config.eval_every == 0
+        save = step % config.checkpoint_every == 0 or step == total
+        if evaluate or save:  # the state about to be used has to be known good first
+          record = finish(*pending)
+          pending = None
+          paused = time.perf_counter()
+          if evaluate:
+            scores = validate(eval_step, state.params, val_loader, config.eval_batches, mesh)
+            logging.info('step %d: %s', step, json.dumps(scores))
+            record.update(scores)
+          writer.write(step, record)
+          if save:
+            checkpoints.save(manager, state)
+          clock += time.perf_counter() - paused  # evaluation and saving are not training time
   return state
