@@ -1,4 +1,5 @@
 """Loading experiment configs: `configs/NAME.py[:arg]` files with a `get_config(arg)` function."""
+import ast
 import importlib.util
 import os
 import sys
@@ -30,3 +31,16 @@ def load_config(path: str, overrides: dict | None = None) -> ml_collections.Conf
       node = node[name]
     node[leaf] = value
   return config
+
+
+def parse_overrides(items: list[str]) -> dict:
+  """['model.dim=64', 'eval.method=oracle'] -> {'model.dim': 64, 'eval.method': 'oracle'}: values are Python
+  literals where they parse as one, else strings."""
+  overrides = {}
+  for item in items:
+    key, _, value = item.partition('=')
+    try:
+      overrides[key] = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      overrides[key] = value
+  return overrides

@@ -4,14 +4,13 @@ Usage: python -m mixri_jax.summary --config configs/paper.py [--batch 1] [--over
 The last line printed is one JSON object with at least `params` and `flops_per_sample`.
 """
 import argparse
-import ast
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mixri_jax.config import load_config
+from mixri_jax.config import load_config, parse_overrides
 from mixri_jax.model import MixRI
 
 
@@ -61,14 +60,7 @@ def main():
   parser.add_argument('--batch', type=int, default=1, help='samples in the analysed forward pass')
   parser.add_argument('--override', nargs='*', default=[], help='key=value, e.g. model.dim=128')
   args = parser.parse_args()
-  overrides = {}
-  for item in args.override:
-    key, _, value = item.partition('=')
-    try:
-      overrides[key] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      overrides[key] = value
-  config = load_config(args.config, overrides)
+  config = load_config(args.config, parse_overrides(args.override))
 
   params = param_shapes(config)
   for name, n in params_per_module(params).items():

@@ -35,3 +35,9 @@ def test_paper_values():
 def test_missing_config_file_names_it():
   with pytest.raises(FileNotFoundError, match='configs/nope.py'):
     load_config('configs/nope.py')
+
+
+def test_parse_overrides_reads_literals_and_strings():
+  from mixri_jax.config import parse_overrides
+  assert parse_overrides(['model.dim=64', 'eval.method=oracle', 'model.stage_fields=(2, 4)']) == {
+      'model.dim': 64, 'eval.method': 'oracle', 'model.stage_fields': (2, 4)}
