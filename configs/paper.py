@@ -85,6 +85,7 @@ def get_config(arg=None):
 
   c.batch_size = 32                       # global batch: 8 per device on the paper's 4 GPUs
   c.total_steps = 600_000
+  c.train_minutes = 0.0                   # > 0: stop (and save) after this much training; rerun to continue
   c.log_every = 100
   c.checkpoint_every = 5000
   c.keep_checkpoints = 3

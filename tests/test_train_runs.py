@@ -129,3 +129,11 @@ def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(refe
   assert f'checkpoint {STEPS}' in log and 'cannot be restored' in log and f'resuming from step {STEPS - EVERY}' in log
   assert _losses(workdir) == reference[1]
   assert os.path.isdir(os.path.join(workdir, 'checkpoints_unreadable', str(STEPS)))
+
+
+def test_a_time_bounded_run_saves_and_the_same_command_continues_it(reference, cache, tmp_path):
+  workdir = str(tmp_path)
+  log = _train(workdir, cache, '--config.train_minutes=1e-9')  # out of time after its first step
+  assert 'train_minutes' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', '1'))
+  _train(workdir, cache)
+  assert _losses(workdir) == reference[1]

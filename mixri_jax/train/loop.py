@@ -70,6 +70,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
   validation loss every `eval_every` steps) and WORKDIR/checkpoints (every `checkpoint_every` steps and at the
   end). Started again with the same workdir, it resumes from the newest checkpoint and produces the same
   numbers as a run never stopped (docs/TRAINING.md).
+  With `config.train_minutes` > 0 it stops after that much training time, saving a checkpoint, with the
+  schedule of the whole run: the same command later continues it.
   Raises NonFiniteError when a step's loss or gradient is not finite.
   """
   distributed.initialize(config.distributed)
@@ -140,6 +142,7 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
         clock, clock_steps = time.perf_counter(), 0
         return {**metrics, 'steps_per_s': rate, 'samples_per_s': rate * config.batch_size}
 
+      deadline = time.perf_counter() + 60 * config.train_minutes if config.train_minutes else None
       for step in range(start_step + 1, total + 1):
         if step > start_step + 1:
           batch = distributed.global_batch(next(batches), mesh)
@@ -147,8 +150,9 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
         if pending is not None:
           writer.write(pending[0], finish(*pending))
         pending = (step, metrics)
+        out_of_time = deadline is not None and _agree(time.perf_counter() > deadline)
         evaluate = step % config.eval_every == 0
-        save = step % config.checkpoint_every == 0 or step == total
+        save = step % config.checkpoint_every == 0 or step == total or out_of_time
         if evaluate or save:  # the state about to be used has to be known good first
           record = finish(*pending)
           pending = None
@@ -161,4 +165,15 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
           if save:
             checkpoints.save(manager, state)
           clock += time.perf_counter() - paused  # evaluation and saving are not training time
+        if out_of_time:
+          logging.info('train_minutes (%g) reached at step %d of %d: saved; the same command continues',
+                       config.train_minutes, step, total)
+          break
   return state
+
+
+def _agree(flag: bool) -> bool:
+  """Process 0's `flag` on every process, so that all of them stop at the same step."""
+  if jax.process_count() == 1:
+    return flag
+  return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag)))
