@@ -1,0 +1,44 @@
+"""Plots a training run's learning curve (metrics.jsonl): training and validation loss, and the validation
+location error and occlusion accuracy, against steps.
+
+  python bench/learning_curve.py --workdir runs/cpu --out results/cpu_curve.png
+"""
+import argparse
+import json
+import os
+
+import matplotlib
+
+matplotlib.use('Agg')
+import matplotlib.pyplot as plt  # noqa: E402
+
+from mixri_jax.train.metrics import read_metrics  # noqa: E402
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument('--workdir', required=True)
+  parser.add_argument('--out', required=True)
+  args = parser.parse_args()
+  records = read_metrics(args.workdir)
+  train = [r for r in records if 'loss' in r]
+  val = [r for r in records if 'val_loss' in r]
+  figure, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+  axes[0].plot([r['step'] for r in train], [r['loss'] for r in train], label='train L', alpha=0.6)
+  axes[0].plot([r['step'] for r in val], [r['val_loss'] for r in val], 'o-', label='validation L')
+  axes[0].set_title('loss')
+  axes[1].plot([r['step'] for r in val], [r['val_uv_error_px'] for r in val], 'o-', label='validation')
+  axes[1].set_title('location error of visible points (crop px)')
+  axes[2].plot([r['step'] for r in val], [r['val_occ_accuracy'] for r in val], 'o-', label='validation')
+  axes[2].set_title('occlusion accuracy')
+  for axis in axes:
+    axis.set_xlabel('step')
+    axis.legend()
+  figure.tight_layout()
+  os.makedirs(os.path.dirname(args.out) or '.', exist_ok=True)
+  figure.savefig(args.out, dpi=90)
+  print(json.dumps({'steps': train[-1]['step'], 'final_val': val[-1] if val else None}))
+
+
+if __name__ == '__main__':
+  main()
