@@ -1,4 +1,4 @@
-"""The data engine's throughput: synthetic scenes, preparation, and the training loader (issue: data engine).
+"""The data engine's throughput: synthetic scenes, preparation, and the training loader.
 
   python bench/bench_data.py --config configs/paper.py [--images 12] [--objects 8] [--batches 20]
 

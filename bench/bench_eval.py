@@ -1,4 +1,4 @@
-"""Inference costs of the evaluation (issue 6): per-object latency split into reference features, network and
+"""Inference costs of the evaluation: per-object latency split into reference features, network and
 PnP at S = 12 and 24, objects per second with batching, and the onboarding of a new object.
 
   python bench/bench_eval.py --config configs/paper.py [--num_refs 12,24] [--batch 4] [--repeats 3]

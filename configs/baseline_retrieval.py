@@ -1,4 +1,4 @@
-"""The retrieval baseline (issue 7) that MixRI must beat, run by the same eval.py.
+"""The retrieval baseline that MixRI must beat, run by the same eval.py.
 
 The pose of the bank view most similar to the query by global descriptor (pooled invariant encoder features of
 the checkpoint's encoder), the in-plane rotation that best aligns its feature map with the query's, and the

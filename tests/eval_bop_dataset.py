@@ -1,4 +1,4 @@
-"""A small synthetic BOP test set of novel objects for the evaluation tests, written once per session."""
+"""A small synthetic BOP test set of novel objects for the evaluation tests, written once per test session."""
 import os
 
 from mixri_jax.datasets import bop_synthetic, scenes, synthetic

@@ -1,4 +1,4 @@
-"""The retrieval baseline (issue 7): the pose of the most similar reference, rolled and placed by the box.
+"""The retrieval baseline: the pose of the most similar reference, rolled and placed by the box.
 
 Both the query and the reference are seen through the same SPEC-4 crop rule (the square around the detection
 box, resp. around the reference's mask box), so an object that fills the reference crop fills the query crop

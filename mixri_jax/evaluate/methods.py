@@ -3,7 +3,7 @@
 - 'network': MixRI predicts u_{0,k} and O_{0,k} from the query and the references, then PnP (SPEC 7);
 - 'oracle': the ground-truth u_{0,k}, O_{0,k} (optionally with pixel noise) go into the same PnP: the upper
   bound of the pipeline for these references and points;
-- 'retrieval': the baseline of issue 7, the pose of the most similar bank view (evaluate/baseline.py).
+- 'retrieval': the baseline, the pose of the most similar bank view (evaluate/baseline.py).
 References are config.eval.references: 'fps' (MixRI, fixed per object) or 'retrieval' (MixRI+, per query).
 """
 import dataclasses
