@@ -24,12 +24,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ONE_BATCH_SIZE = {'eval.batch_sizes': (4,)}  # one compiled shape per function keeps the module fast
 
 
-@pytest.fixture(scope='module', autouse=True)
-def fast_compile():
-  previous = jax.config.read('jax_disable_most_optimizations')
-  jax.config.update('jax_disable_most_optimizations', True)
-  yield
-  jax.config.update('jax_disable_most_optimizations', previous)
+pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
 
 
 @pytest.fixture(scope='module')

@@ -17,13 +17,7 @@ from random_batch import random_batch
 INPUTS = ('query', 'refs', 'ref_uv', 'ref_occ')
 
 
-@pytest.fixture(scope='module', autouse=True)
-def fast_compiles():
-  """These tests are compile-bound on CPU: skip XLA's expensive passes (results are the same)."""
-  previous = jax.config.read('jax_disable_most_optimizations')
-  jax.config.update('jax_disable_most_optimizations', True)
-  yield
-  jax.config.update('jax_disable_most_optimizations', previous)
+pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
 
 
 def _init(config, batch):
