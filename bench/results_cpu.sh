@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The evaluations behind RESULTS.md: a trained configs/cpu.py run (WORKDIR) on the embedded novel-object BOP
+# test set, with the paper's test-time ablations (no retraining) and both baselines, through eval.py.
+#   bash bench/results_cpu.sh runs/cpu results/cpu
+set -euo pipefail
+WORKDIR=${1:-runs/cpu}
+OUT=${2:-results/cpu}
+PY=${PY:-.venv/bin/python}
+mkdir -p "$OUT"
+read -r DATASET DETECTIONS < <($PY -c "
+from mixri_jax.config import load_config
+from mixri_jax.datasets import embedded
+print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py'), progress=False))")
+
+run() {  # NAME CONFIG [eval.py flags...]
+  local name=$1 config=$2; shift 2
+  $PY eval.py --config "$config" --workdir "$WORKDIR" --dataset_dir "$DATASET" --detections "$DETECTIONS" \
+    --output "$OUT/${name}_synth-test.csv" "$@" 2>"$OUT/$name.log" | tail -n 1 >"$OUT/$name.json"
+  echo "$name $(cat "$OUT/$name.json" | cut -c1-160)"
+}
+
+for s in 4 6 8 12 24; do run "mixriS$s" configs/cpu.py --num_refs $s; done
+run mixriS8vis configs/cpu.py --num_refs 8 --vis "$OUT/vis"
+for tau in 1.0 0.5; do run "mixriTau${tau/./}" configs/cpu.py --num_refs 8 --config.eval.tau_occ=$tau; done
+run retrieval configs/baseline_retrieval.py:cpu
+run oracle configs/cpu.py --config.eval.method=oracle
+run mixriplus configs/mixri_plus.py:cpu
