@@ -26,6 +26,7 @@ import optax  # noqa: E402
 from mixri_jax.config import load_config  # noqa: E402
 from mixri_jax.losses import mixri_loss  # noqa: E402
 from mixri_jax.model import MixRI  # noqa: E402
+from mixri_jax.train.step import compiler_options  # noqa: E402
 
 
 def machine():
@@ -137,7 +138,9 @@ def main():
       return optax.apply_updates(params, updates), opt_state, loss
 
     opt_state = optimiser.init(params)
-    step = jax.jit(train_step).lower(params, opt_state, batch).compile()
+    # The trainer's XLA options (its memory-optimised CPU scheduler), so that memory and speed are the trainer's.
+    step = jax.jit(train_step, compiler_options=compiler_options(jax.default_backend()))
+    step = step.lower(params, opt_state, batch).compile()
     step_flops, step_bytes = compiled_stats(step)
     step_best, _, step_cpu = seconds_per_call(lambda: step(params, opt_state, batch), iters=args.iters)
     result.update({'samples_per_s': args.batch / step_best, 's_per_sample_train': step_best / args.batch,

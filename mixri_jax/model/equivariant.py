@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mixri_jax.model.dense import matmul_f32
+
 
 def group_order(rotations):
   """Channels per regular field: n for C_n, 1 for plain convolutions (rotations = 0)."""
@@ -71,6 +73,50 @@ def rotated_filters(kernel, rotations):
   return jnp.stack([jnp.rot90(base[r % len(base)], k=r // len(base), axes=(0, 1)) for r in range(order)])
 
 
+def _xla_conv(x, kernel, stride, padding):
+  return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((padding, padding), (padding, padding)),
+                                      dimension_numbers=('NHWC', 'HWIO', 'NHWC'),
+                                      preferred_element_type=jnp.float32)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _spatial_conv(x, kernel, stride, padding):
+  """`_xla_conv` (float32 output) whose kernel gradient is one matmul per filter tap.
+
+  XLA:CPU computes the kernel gradient of a convolution as another convolution that treats the batch as
+  channels; YNNPACK runs that at about a quarter of its matmul rate, and it was the largest cost of the
+  encoder's backward pass. Here tap (i, j) of the gradient is g^T @ (the input pixels that tap reads), a
+  [C_out, B H' W'] x [B H' W', C_in] matmul: about 2x faster at every encoder layer, the same sums. The
+  input gradient stays XLA's (a transposed convolution, as fast as the forward). Each tap's input pixels
+  are a copy the size of the layer's input; XLA's default CPU scheduler keeps all k^2 copies alive at once,
+  its memory-optimised one (which `train.step` selects) one or two.
+  """
+  return _xla_conv(x, kernel, stride, padding)
+
+
+def _spatial_conv_fwd(x, kernel, stride, padding):
+  return _xla_conv(x, kernel, stride, padding), (x, kernel)
+
+
+def _spatial_conv_bwd(stride, padding, residuals, grad):
+  x, kernel = residuals
+  size, _, channels, features = kernel.shape
+  dx = jax.vjp(lambda x: _xla_conv(x, kernel, stride, padding), x)[1](grad)[0]
+  grad = grad.astype(x.dtype)
+  height, width = grad.shape[1:3]
+  x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+  pixels = ((0, 1, 2), (0, 1, 2))
+  taps = [jax.lax.dot_general(grad, x[:, row:row + stride * (height - 1) + 1:stride,
+                                      col:col + stride * (width - 1) + 1:stride],
+                              (pixels, ((), ())), preferred_element_type=jnp.float32)
+          for row in range(size) for col in range(size)]                 # each [C_out, C_in]
+  dkernel = jnp.stack(taps).reshape(size, size, features, channels).transpose(0, 1, 3, 2)
+  return dx, dkernel.astype(kernel.dtype)
+
+
+_spatial_conv.defvjp(_spatial_conv_fwd, _spatial_conv_bwd)
+
+
 def _conv(x, kernel, stride, padding, dtype):
   """NHWC / HWIO convolution with symmetric integer padding, in the compute dtype, accumulated in float32.
 
@@ -79,11 +125,9 @@ def _conv(x, kernel, stride, padding, dtype):
   """
   x, kernel = x.astype(dtype), kernel.astype(dtype)
   if kernel.shape[:2] == (1, 1) and stride == 1 and padding == 0:
-    y = jax.lax.dot_general(x, kernel[0, 0], (((3,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+    y = matmul_f32(x, kernel[0, 0])
   else:
-    y = jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((padding, padding), (padding, padding)),
-                                     dimension_numbers=('NHWC', 'HWIO', 'NHWC'),
-                                     preferred_element_type=jnp.float32)
+    y = _spatial_conv(x, kernel, stride, padding)
   return y.astype(dtype)
 
 

@@ -51,6 +51,19 @@ def eval_step(params, batch: dict, *, loss_fn: LossFn) -> dict:
   return {**terms, 'loss': loss}
 
 
+def compiler_options(platform: str) -> dict:
+  """XLA options for a train step on `platform` ('cpu', 'gpu', ...).
+
+  On CPU, XLA's default scheduler orders the program for concurrency and keeps many more buffers alive than
+  the step needs (the forward's activations and, in the backward, the encoder's per-tap input windows,
+  mixri_jax/model/equivariant.py). Its memory-optimised scheduler cuts the paper configuration's peak from
+  9.4 to 5.5 GiB at batch 2, at the same speed.
+  """
+  if platform == 'cpu':
+    return {'xla_cpu_scheduler_type': 'CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED'}
+  return {}
+
+
 def jit_train_step(mesh: Mesh, loss_fn: LossFn, optimizer: optax.GradientTransformation,
                    schedule: optax.Schedule):
   """`train_step` jitted over `mesh`: state replicated and donated, batch sharded on 'data', metrics replicated.
@@ -60,7 +73,8 @@ def jit_train_step(mesh: Mesh, loss_fn: LossFn, optimizer: optax.GradientTransfo
   """
   step = lambda state, batch: train_step(state, batch, loss_fn=loss_fn, optimizer=optimizer, schedule=schedule)
   return jax.jit(step, in_shardings=(replicated(mesh), data_sharded(mesh)),
-                 out_shardings=(replicated(mesh), replicated(mesh)), donate_argnums=0)
+                 out_shardings=(replicated(mesh), replicated(mesh)), donate_argnums=0,
+                 compiler_options=compiler_options(mesh.devices.flat[0].platform))
 
 
 def jit_eval_step(mesh: Mesh, loss_fn: LossFn):
