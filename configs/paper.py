@@ -72,6 +72,7 @@ def get_config(arg=None):
   c.loss = ml_collections.ConfigDict()
   c.loss.loc_weight = 100.0               # lambda
   c.loss.huber_delta = 0.0357             # 4 px at 224, on coordinates normalised to [-1, 1]
+  c.loss.heatmap_weight = 0.0             # heatmap cross-entropy, not in the paper (docs/TRAINING.md)
 
   # --- Optimiser and schedule (supplementary, SPEC 8) ---
   c.optim = ml_collections.ConfigDict()

@@ -65,3 +65,29 @@ def test_four_pixels_is_the_huber_knee_at_224():
   # 4 px in x, 0 in y: 0.5 * delta^2 / 2 (mean over the two coordinates), up to the 4/224*2 rounding of delta.
   np.testing.assert_allclose(at_knee, 0.5 * 0.0357 ** 2 / 2, rtol=2e-3)
   assert occlusion_loss(jnp.zeros((1,)), jnp.ones((1,))).shape == (1,)
+
+
+def test_heatmap_loss_is_cross_entropy_against_the_bilinear_cell_target():
+  from mixri_jax.losses import heatmap_loss
+  rng = np.random.default_rng(3)
+  heatmap = rng.normal(size=(1, 2, 4, 5)).astype(np.float32)
+  # Point 0 sits between cells (x 1.25, y 2.5) at stride 8 (cell j's centre is pixel 8j + 3.5); point 1 is occluded.
+  uv = np.array([[[8 * 1.25 + 3.5, 8 * 2.5 + 3.5], [-1.0, -1.0]]], np.float32)
+  occ = np.array([[0.0, 1.0]], np.float32)
+  loss = np.asarray(heatmap_loss(jnp.asarray(heatmap), jnp.asarray(uv), jnp.asarray(occ), 40, 3.0))
+  logits = 3.0 * heatmap[0, 0].astype(np.float64)
+  log_probs = logits - np.log(np.exp(logits).sum())
+  target = {(2, 1): 0.75 * 0.5, (2, 2): 0.25 * 0.5, (3, 1): 0.75 * 0.5, (3, 2): 0.25 * 0.5}  # (row, column)
+  expected = -sum(weight * log_probs[cell] for cell, weight in target.items())
+  np.testing.assert_allclose(loss[0, 0], expected, rtol=1e-5)
+  assert loss[0, 1] == 0.0
+
+
+def test_heatmap_term_is_added_only_when_weighted():
+  batch, outputs = _batch_and_outputs(size=64)
+  outputs['heatmap'] = jnp.asarray(np.random.default_rng(1).normal(size=(2, 50, 8, 8)), jnp.float32)
+  weighted = ml_collections.ConfigDict(dict(LOSS.to_dict(), heatmap_weight=0.5))
+  loss, metrics = mixri_loss(outputs, batch, weighted, 64, 20.0)
+  np.testing.assert_allclose(loss, metrics['loss_occ'] + 100.0 * metrics['loss_loc'] + 0.5 * metrics['loss_heat'],
+                             rtol=1e-6)
+  assert 'loss_heat' not in mixri_loss(outputs, batch, LOSS, 64)[1]

@@ -24,7 +24,7 @@ def mixri_loss_fn(model, config: ml_collections.ConfigDict) -> LossFn:
   def loss_fn(params, batch, rng):
     del rng  # MixRI's forward pass draws no random numbers (no dropout); the augmentations are the loader's
     outputs = model.apply({'params': params}, batch['query'], batch['refs'], batch['ref_uv'], batch['ref_occ'])
-    return mixri_loss(outputs, batch, config.loss, config.image_size)
+    return mixri_loss(outputs, batch, config.loss, config.image_size, config.model.softargmax_temperature)
 
   return loss_fn
 
