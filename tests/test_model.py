@@ -108,6 +108,23 @@ def test_fully_masked_attention_rows_give_zeros_and_finite_gradients():
   np.testing.assert_array_equal(masked_attention(q, k, v_changed, mask)[2], out[2])
 
 
+def test_masked_attention_and_its_gradients_match_autodiff_of_softmax():
+  def reference(q, k, v, mask):
+    logits = jnp.einsum('...qhd,...khd->...hqk', q, k) / np.sqrt(q.shape[-1])
+    weights = jax.nn.softmax(jnp.where(mask[..., None, None, :], logits, jnp.finfo(jnp.float32).min), axis=-1)
+    return jnp.einsum('...hqk,...khd->...qhd', weights, v) * jnp.any(mask, -1)[..., None, None, None]
+
+  rng = np.random.default_rng(1)
+  q, k, v = (jnp.asarray(rng.normal(size=(3, 6, 2, 4)), jnp.float32) for _ in range(3))
+  mask = jnp.asarray(rng.uniform(size=(3, 6)) < 0.6).at[1].set(False)
+  cotangent = jnp.asarray(rng.normal(size=q.shape), jnp.float32)
+  out, pullback = jax.vjp(lambda q, k, v: masked_attention(q, k, v, mask), q, k, v)
+  want_out, want_pullback = jax.vjp(lambda q, k, v: reference(q, k, v, mask), q, k, v)
+  np.testing.assert_allclose(out, want_out, atol=1e-6)
+  for got, want in zip(pullback(cotangent), want_pullback(cotangent)):
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
 def _rotation_error(encode, turns=1):
   """max |f(rot90^turns I) - rot90^turns f(I)| / max |f(I)| for an encoder f on two 64 x 64 images."""
   images = np.random.default_rng(0).integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
