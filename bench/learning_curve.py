@@ -1,7 +1,7 @@
 """Plots a training run's learning curve (metrics.jsonl): training and validation loss, and the validation
-location error and occlusion accuracy, against steps.
+location error and occlusion accuracy, against steps; with --ar (bench/curve_ar.sh's output) also the test AR.
 
-  python bench/learning_curve.py --workdir runs/cpu --out results/cpu_curve.png
+  python bench/learning_curve.py --workdir runs/cpu --out results/cpu_curve.png [--ar results/cpu/curve_ar.jsonl]
 """
 import argparse
 import json
@@ -19,11 +19,13 @@ def main():
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   parser.add_argument('--workdir', required=True)
   parser.add_argument('--out', required=True)
+  parser.add_argument('--ar', help='JSON lines {step, AR, ...} from bench/curve_ar.sh')
   args = parser.parse_args()
   records = read_metrics(args.workdir)
   train = [r for r in records if 'loss' in r]
   val = [r for r in records if 'val_loss' in r]
-  figure, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+  ar = [json.loads(line) for line in open(args.ar)] if args.ar else []
+  figure, axes = plt.subplots(1, 4 if ar else 3, figsize=(17 if ar else 13, 3.6))
   axes[0].plot([r['step'] for r in train], [r['loss'] for r in train], label='train L', alpha=0.6)
   axes[0].plot([r['step'] for r in val], [r['val_loss'] for r in val], 'o-', label='validation L')
   axes[0].set_title('loss')
@@ -31,6 +33,9 @@ def main():
   axes[1].set_title('location error of visible points (crop px)')
   axes[2].plot([r['step'] for r in val], [r['val_occ_accuracy'] for r in val], 'o-', label='validation')
   axes[2].set_title('occlusion accuracy')
+  if ar:
+    axes[3].plot([r['step'] for r in ar], [100 * r['AR'] for r in ar], 'o-', label='MixRI, S = 8')
+    axes[3].set_title('AR on the novel-object test set (%)')
   for axis in axes:
     axis.set_xlabel('step')
     axis.legend()

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# AR on the embedded novel-object BOP test set at every checkpoint kept in CKPTS (copies of a run's
+# checkpoints/<step> folders, see RESULTS.md) whose step is a multiple of EVERY (default 400), through eval.py;
+# one JSON line per step into OUT.
+#   [EVERY=400] bash bench/curve_ar.sh runs/cpu_ckpts results/cpu/curve_ar.jsonl [configs/cpu.py]
+set -euo pipefail
+CKPTS=$1
+OUT=$2
+CONFIG=${3:-configs/cpu.py}
+PY=${PY:-.venv/bin/python}
+EVERY=${EVERY:-400}
+read -r DATASET DETECTIONS < <($PY -c "
+from mixri_jax.config import load_config
+from mixri_jax.datasets import embedded
+print(*embedded.ensure_bop_test_set(load_config('$CONFIG'), progress=False))")
+SCRATCH=$(mktemp -d)
+trap 'rm -rf "$SCRATCH"' EXIT
+mkdir -p "$(dirname "$OUT")"
+: >"$OUT"
+for step in $(ls "$CKPTS" | grep -E '^[0-9]+$' | sort -n); do
+  (( step % EVERY == 0 )) || continue
+  mkdir -p "$SCRATCH/$step/checkpoints"
+  cp -r "$CKPTS/$step" "$SCRATCH/$step/checkpoints/$step"
+  $PY eval.py --config "$CONFIG" --workdir "$SCRATCH/$step" --dataset_dir "$DATASET" --detections "$DETECTIONS" \
+    --output "$SCRATCH/mixri_synth-test.csv" 2>"$SCRATCH/eval.log" | tail -n 1 |
+    $PY -c "import json, sys; r = json.loads(sys.stdin.read()); print(json.dumps({'step': $step, **{k: r[k] for k in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD')}}))" |
+    tee -a "$OUT"
+done
