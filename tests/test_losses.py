@@ -4,7 +4,7 @@ import ml_collections
 import numpy as np
 import optax
 
-from mixri_jax.losses import huber, location_loss, mixri_loss, occlusion_loss
+from mixri_jax.losses import heatmap_loss, huber, location_loss, mixri_loss, occlusion_loss
 
 LOSS = ml_collections.ConfigDict({'loc_weight': 100.0, 'huber_delta': 0.0357})
 
@@ -68,7 +68,6 @@ def test_four_pixels_is_the_huber_knee_at_224():
 
 
 def test_heatmap_loss_is_cross_entropy_against_the_bilinear_cell_target():
-  from mixri_jax.losses import heatmap_loss
   rng = np.random.default_rng(3)
   heatmap = rng.normal(size=(1, 2, 4, 5)).astype(np.float32)
   # Point 0 sits between cells (x 1.25, y 2.5) at stride 8 (cell j's centre is pixel 8j + 3.5); point 1 is occluded.

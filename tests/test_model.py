@@ -9,7 +9,9 @@ from mixri_jax import summary
 from mixri_jax.config import load_config
 from mixri_jax.losses import mixri_loss
 from mixri_jax.model import MixRI
+from mixri_jax.model import equivariant
 from mixri_jax.model.attention import masked_attention
+from mixri_jax.model.dense import matmul_f32
 from mixri_jax.model.encoder import Encoder
 from mixri_jax.model.equivariant import rotated_filters
 from random_batch import random_batch
@@ -123,6 +125,34 @@ def test_masked_attention_and_its_gradients_match_autodiff_of_softmax():
   np.testing.assert_allclose(out, want_out, atol=1e-6)
   for got, want in zip(pullback(cotangent), want_pullback(cotangent)):
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize('size, stride, padding', [(3, 1, 1), (4, 2, 1), (3, 2, 1), (1, 1, 0)])
+def test_encoder_convolution_gradients_match_xla_autodiff(size, stride, padding):
+  rng = np.random.default_rng(size * 10 + stride)
+  x = jnp.asarray(rng.normal(size=(2, 9, 9, 5)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(size, size, 5, 7)), jnp.float32)
+  plain = lambda x, kernel: jax.lax.conv_general_dilated(
+      x, kernel, (stride, stride), ((padding, padding),) * 2, dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+  out, pullback = jax.vjp(lambda x, kernel: equivariant._conv(x, kernel, stride, padding, jnp.float32), x, kernel)
+  want_out, want_pullback = jax.vjp(plain, x, kernel)
+  np.testing.assert_allclose(out, want_out, rtol=1e-5, atol=1e-5)
+  cotangent = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+  for got, want in zip(pullback(cotangent), want_pullback(cotangent)):
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize('features', [3, 12])  # fewer and more outputs than inputs: both transposes
+def test_matmul_gradients_match_autodiff(features):
+  rng = np.random.default_rng(features)
+  x = jnp.asarray(rng.normal(size=(2, 4, 6)), jnp.float32)
+  kernel = jnp.asarray(rng.normal(size=(6, features)), jnp.float32)
+  out, pullback = jax.vjp(matmul_f32, x, kernel)
+  want_out, want_pullback = jax.vjp(lambda x, kernel: x @ kernel, x, kernel)
+  np.testing.assert_allclose(out, want_out, rtol=1e-5, atol=1e-5)
+  cotangent = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+  for got, want in zip(pullback(cotangent), want_pullback(cotangent)):
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def _rotation_error(encode, turns=1):
