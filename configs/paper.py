@@ -87,6 +87,7 @@ def get_config(arg=None):
   c.batch_size = 32                       # global batch: 8 per device on the paper's 4 GPUs
   c.total_steps = 600_000
   c.train_minutes = 0.0                   # > 0: stop (and save) after this much training; rerun to continue
+  c.stop_at_step = 0                      # > 0: stop (and save) at this step, the schedule still total_steps'
   c.log_every = 100
   c.checkpoint_every = 5000
   c.keep_checkpoints = 3
@@ -112,6 +113,7 @@ def get_config(arg=None):
   c.eval.method = 'network'             # 'network' | 'oracle' (ground-truth u0, O0) | 'retrieval' (baseline)
   c.eval.bank_cache = ''                  # '' = <dataset_dir>/mixri_banks
   c.eval.retrieval_neighbours = 3         # MixRI+: bank views closest (out of plane) to the retrieved one
+  c.eval.retrieval_among = 'references'   # retrieval baseline: the S references ('references') or all bank views
   c.eval.inplane_steps = 36               # retrieval baseline: in-plane angles tried (every 10 degrees)
   c.eval.oracle_noise_px = 0.0            # oracle: Gaussian noise (std, crop pixels) added to the true u0
   c.eval.oracle_match_iou = 0.5           # oracle/vis: a detection takes the gt instance its box overlaps most

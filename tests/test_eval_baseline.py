@@ -1,7 +1,9 @@
 """The retrieval baseline's geometry: feature-map rotation, in-plane search and the pose from a reference."""
+import types
+
 import numpy as np
 
-from mixri_jax.evaluate import baseline, descriptors
+from mixri_jax.evaluate import baseline, descriptors, methods
 from mixri_jax.geometry import camera, rotations
 
 
@@ -21,6 +23,23 @@ def test_inplane_angle_recovers_a_rotation():
   query, _ = descriptors.rotate_feature_map(reference, 2 * np.pi * 5 / 12)
   angle, score = descriptors.inplane_angle(query, reference, steps=12)
   assert np.isclose(angle, 2 * np.pi * 5 / 12) and score > 0.9
+
+
+def test_retrieval_among_the_references_only_picks_references():
+  """The baseline sees what MixRI sees: with among='references' the view comes from the S FPS references."""
+  rng = np.random.default_rng(2)
+  bank_maps = rng.normal(size=(20, 4, 4, 6)).astype(np.float32)
+  views = np.array([3, 8, 15])
+  obj = types.SimpleNamespace(descriptors=descriptors.global_descriptors(bank_maps),
+                              fps=types.SimpleNamespace(views=views))
+  network = types.SimpleNamespace(encode=lambda images: bank_maps[images[:, 0, 0, 0]])
+  crops = [types.SimpleNamespace(rgb=np.full((2, 2, 3), view, np.uint8)) for view in (0, 8, 19)]
+  detections = [types.SimpleNamespace(obj_id=1)] * 3
+  _, in_bank, _ = methods.retrieve_views(network, {1: obj}, detections, crops, among='bank')
+  _, in_refs, _ = methods.retrieve_views(network, {1: obj}, detections, crops, among='references')
+  assert in_bank == [0, 8, 19]
+  similarity = obj.descriptors[[0, 8, 19]] @ obj.descriptors[views].T
+  assert in_refs == list(views[np.argmax(similarity, axis=1)]) and in_refs[1] == 8
 
 
 def test_global_descriptors_are_unit_and_retrieve_themselves():

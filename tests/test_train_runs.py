@@ -137,3 +137,10 @@ def test_a_time_bounded_run_saves_and_the_same_command_continues_it(reference, c
   assert 'train_minutes' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', '1'))
   _train(workdir, cache)
   assert _losses(workdir) == reference[1]
+
+
+def test_a_run_stopped_at_a_step_is_the_start_of_the_long_run(reference, cache, tmp_path):
+  workdir = str(tmp_path)
+  log = _train(workdir, cache, f'--config.stop_at_step={STEPS - 1}')
+  assert 'stop_at_step' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', str(STEPS - 1)))
+  assert _losses(workdir) == reference[1][:STEPS - 1]

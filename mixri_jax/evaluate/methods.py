@@ -3,7 +3,9 @@
 - 'network': MixRI predicts u_{0,k} and O_{0,k} from the query and the references, then PnP (SPEC 7);
 - 'oracle': the ground-truth u_{0,k}, O_{0,k} (optionally with pixel noise) go into the same PnP: the upper
   bound of the pipeline for these references and points;
-- 'retrieval': the baseline, the pose of the most similar bank view (evaluate/baseline.py).
+- 'retrieval': the baseline, the pose of the most similar view (evaluate/baseline.py), chosen among the
+  object's S references (config.eval.retrieval_among = 'references', what MixRI sees) or all its bank views
+  ('bank': a template baseline with 162 views).
 References are config.eval.references: 'fps' (MixRI, fixed per object) or 'retrieval' (MixRI+, per query).
 """
 import dataclasses
@@ -54,12 +56,13 @@ def select_references(network, objects: dict, detections, crops, config) -> list
   retrieved by global descriptor from the query crop."""
   if config.eval.references == 'fps':
     return [objects[d.obj_id].fps for d in detections]
-  _, anchors, _ = retrieve_views(network, objects, detections, crops)
+  _, anchors, _ = retrieve_views(network, objects, detections, crops, among='bank')
   return [retrieved_references(objects[d.obj_id], anchor, config) for d, anchor in zip(detections, anchors)]
 
 
-def retrieve_views(network, objects: dict, detections, crops):
-  """The bank view of each detection's object most similar to its crop by global descriptor.
+def retrieve_views(network, objects: dict, detections, crops, among: str):
+  """The view of each detection's object most similar to its crop by global descriptor, among its bank views
+  (`among` = 'bank') or its FPS references ('references').
 
   Returns the crops' feature maps [B, R/8, R/8, D], the views' bank indices [B] and their cosine similarities [B].
   """
@@ -67,7 +70,8 @@ def retrieve_views(network, objects: dict, detections, crops):
   anchors, similarities = [], []
   for d, descriptor in zip(detections, descriptors.global_descriptors(maps)):
     bank = objects[d.obj_id].descriptors
-    anchor = int(descriptors.retrieve(descriptor[None], bank)[0])
+    views = np.arange(len(bank)) if among == 'bank' else objects[d.obj_id].fps.views
+    anchor = int(views[descriptors.retrieve(descriptor[None], bank[views])[0]])
     anchors.append(anchor)
     similarities.append(float(descriptor @ bank[anchor]))
   return maps, anchors, similarities
@@ -105,10 +109,11 @@ def oracle_estimates(network, objects: dict, detections, crops, truth, config, s
 
 
 def retrieval_estimates(network, objects: dict, detections, crops, config) -> list[Estimate]:
-  """The baseline: the most similar bank view by global descriptor, the in-plane angle that best aligns its
-  feature map with the query's, and the translation from the box (evaluate/baseline.py).
-  Score: detection score x descriptor similarity (clipped at 0)."""
-  query_maps, anchors, similarities = retrieve_views(network, objects, detections, crops)
+  """The baseline: the most similar reference (or bank view, config.eval.retrieval_among) by global descriptor,
+  the in-plane angle that best aligns its feature map with the query's, and the translation from the box
+  (evaluate/baseline.py). Score: detection score x descriptor similarity (clipped at 0)."""
+  query_maps, anchors, similarities = retrieve_views(network, objects, detections, crops,
+                                                     config.eval.retrieval_among)
   view_crops = [reference_crop(objects[d.obj_id].bank, anchor, config) for d, anchor in zip(detections, anchors)]
   # Encoded again here rather than kept from onboarding: a bank's maps would take 130 MB per object at the
   # paper's 224 px and D = 256, its descriptors take 166 kB.

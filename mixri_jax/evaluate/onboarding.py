@@ -55,7 +55,7 @@ def onboard(obj_id: int, dataset_dir: str, config: ml_collections.ConfigDict, ne
   path = references.bank_path(c.bank_cache, dataset_dir, obj_id, config.image_size)
   bank = references.load_or_build_bank(mesh, path, config.image_size)
   obj = OnboardedObject(obj_id, mesh, bank)
-  if c.references == 'fps' and c.method in ('network', 'oracle'):
+  if c.references == 'fps':  # the retrieval baseline retrieves among these too (eval.retrieval_among)
     rng = object_rng(config.seed, obj_id)
     views = references.fps_views(bank, c.num_refs, rng)
     obj.fps = references.correspond_views(bank, views, config.num_points, rng, config.data.occlusion_tau,

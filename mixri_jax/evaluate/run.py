@@ -40,6 +40,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   if c.references == 'retrieval' and c.num_refs != 1 + c.retrieval_neighbours:
     raise ValueError(f"eval.references='retrieval' gives 1 + eval.retrieval_neighbours = "
                      f'{1 + c.retrieval_neighbours} references, but eval.num_refs is {c.num_refs}')
+  if c.retrieval_among not in ('references', 'bank'):
+    raise ValueError(f"eval.retrieval_among: {c.retrieval_among!r} is not one of 'references', 'bank'")
   if c.score not in ('det_x_inliers', 'det'):
     raise ValueError(f"eval.score: {c.score!r} is not one of 'det_x_inliers', 'det'")
 

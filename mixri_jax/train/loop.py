@@ -70,8 +70,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> Train
   validation loss every `eval_every` steps) and WORKDIR/checkpoints (every `checkpoint_every` steps and at the
   end). Started again with the same workdir, it resumes from the newest checkpoint and produces the same
   numbers as a run never stopped (docs/TRAINING.md).
-  With `config.train_minutes` > 0 it stops after that much training time, saving a checkpoint, with the
-  schedule of the whole run: the same command later continues it.
+  With `config.train_minutes` > 0 it stops after that much training time, and with `config.stop_at_step` > 0
+  at that step, saving a checkpoint, with the schedule of the whole run: the same command without the limit
+  later continues it.
   Raises NonFiniteError when a step's loss or gradient is not finite.
   """
   distributed.initialize(config.distributed)
@@ -112,7 +113,8 @@ def _loaders(config) -> tuple[Loader, Loader]:
 def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer, schedule, is_main):
   """The loop proper, from `state` (whose step is `next_batch`) to `config.total_steps`."""
   start_step, total = int(state.step), config.total_steps
-  if start_step >= total:
+  stop = min(config.stop_at_step, total) if config.stop_at_step > 0 else total
+  if start_step >= stop:
     return state
   writer = MetricsWriter(workdir, start_step, enabled=is_main)
   train_loader, val_loader = _loaders(config)
@@ -150,7 +152,7 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
         if pending is not None:
           writer.write(pending[0], finish(*pending))
         pending = (step, metrics)
-        out_of_time = deadline is not None and _agree(time.perf_counter() > deadline)
+        out_of_time = step == stop or (deadline is not None and _agree(time.perf_counter() > deadline))
         evaluate = step % config.eval_every == 0
         save = step % config.checkpoint_every == 0 or step == total or out_of_time
         if evaluate or save:  # the state about to be used has to be known good first
@@ -165,9 +167,9 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
           if save:
             checkpoints.save(manager, state)
           clock += time.perf_counter() - paused  # evaluation and saving are not training time
-        if out_of_time:
-          logging.info('train_minutes (%g) reached at step %d of %d: saved; the same command continues',
-                       config.train_minutes, step, total)
+        if out_of_time and step < total:
+          logging.info('stopped by train_minutes (%g) or stop_at_step (%d) at step %d of %d: saved; the same '
+                       'command without them continues', config.train_minutes, config.stop_at_step, step, total)
           break
   return state
 
