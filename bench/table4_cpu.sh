@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# The paper's Table 4 at the cpu scale: SAP and MARQ on or off, each trained for the first STEP steps of the
+# same schedule (--config.stop_at_step, docs/TRAINING.md), then AR on the embedded novel-object test set and
+# the validation error at STEP. The full model's arm is REFERENCE's own checkpoint at STEP when it kept one
+# (a recipe run keeps them all), else it is trained like the others. TRAIN_FLAGS fixes the schedule.
+#   STEP=1200 TRAIN_FLAGS="--config.batch_size=4 --config.total_steps=4800 --config.optim.warmup_steps=200" \
+#     bash bench/table4_cpu.sh runs/cpu_b4 results/table4
+set -euo pipefail
+REFERENCE=${1:-runs/cpu}
+OUT=${2:-results/table4}
+PY=${PY:-.venv/bin/python}
+STEP=${STEP:-1200}
+read -r -a FLAGS <<<"${TRAIN_FLAGS:-}"
+mkdir -p "$OUT"
+read -r DATASET DETECTIONS < <($PY -c "
+from mixri_jax.config import load_config
+from mixri_jax.datasets import embedded
+print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py'), progress=False))")
+
+arm() {  # NAME WORKDIR [model overrides...]: trains WORKDIR to STEP unless it has that checkpoint, then scores it
+  local name=$1 workdir=$2; shift 2
+  if [[ ! -d "$workdir/checkpoints/$STEP" ]]; then
+    $PY train.py --config configs/cpu.py --workdir "$workdir" --config.stop_at_step="$STEP" "${FLAGS[@]}" "$@" \
+      2>"$OUT/$name.train.log"
+  fi
+  local scratch="$OUT/$name.ckpt"  # eval.py reads the newest checkpoint of a workdir: give it the one at STEP
+  rm -rf "$scratch" && mkdir -p "$scratch/checkpoints" && cp -r "$workdir/checkpoints/$STEP" "$scratch/checkpoints/"
+  $PY eval.py --config configs/cpu.py --workdir "$scratch" --dataset_dir "$DATASET" --detections "$DETECTIONS" \
+    --output "$OUT/${name}_synth-test.csv" "$@" 2>"$OUT/$name.log" | tail -n 1 >"$OUT/$name.json"
+  rm -rf "$scratch"
+  $PY -c "
+import json
+val = [r for r in map(json.loads, open('$workdir/metrics.jsonl')) if r.get('step') == $STEP and 'val_loss' in r]
+ar = json.load(open('$OUT/$name.json'))
+print(json.dumps({'arm': '$name', 'step': $STEP, 'AR': ar['AR'], 'val_uv_error_px': val[-1]['val_uv_error_px'],
+                  'val_occ_accuracy': val[-1]['val_occ_accuracy']}))" | tee -a "$OUT/table4.jsonl"
+}
+
+: >"$OUT/table4.jsonl"
+arm full "$REFERENCE"
+arm no_sap runs/cpu_nosap --config.model.use_sap=False
+arm no_marq runs/cpu_nomarq --config.model.use_marq=False
