@@ -7,7 +7,6 @@ count / time), the 2048^2 float32 matmul peak, the forward's peak memory, and wi
 forward + backward + AdamW samples/s.
 """
 import argparse
-import ast
 import json
 import os
 import platform
@@ -23,7 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from mixri_jax.config import load_config  # noqa: E402
+from mixri_jax.config import load_config, parse_overrides  # noqa: E402
 from mixri_jax.losses import mixri_loss  # noqa: E402
 from mixri_jax.model import MixRI  # noqa: E402
 from mixri_jax.train.step import compiler_options  # noqa: E402
@@ -94,13 +93,7 @@ def main():
   parser.add_argument('--train', action='store_true', help='also time forward + backward + AdamW')
   parser.add_argument('--override', nargs='*', default=[], help='key=value, e.g. model.dtype=bfloat16')
   args = parser.parse_args()
-  overrides = {}
-  for item in args.override:
-    key, _, value = item.partition('=')
-    try:
-      overrides[key] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      overrides[key] = value
+  overrides = parse_overrides(args.override)
   config = load_config(args.config, overrides)
   load_before = os.getloadavg()[0]
 
