@@ -17,7 +17,7 @@ from mixri_jax.config import load_config
 from mixri_jax.datasets import embedded
 print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py'), progress=False))")
 
-arm() {  # NAME WORKDIR [model overrides...]: trains WORKDIR to STEP unless it has that checkpoint, then scores it
+arm() {  # NAME (letters and digits: a BOP method name) WORKDIR [model overrides...]: trains WORKDIR to STEP unless it has that checkpoint, then scores it
   local name=$1 workdir=$2; shift 2
   if [[ ! -d "$workdir/checkpoints/$STEP" ]]; then
     $PY train.py --config configs/cpu.py --workdir "$workdir" --config.stop_at_step="$STEP" "${FLAGS[@]}" "$@" \
@@ -38,5 +38,5 @@ print(json.dumps({'arm': '$name', 'step': $STEP, 'AR': ar['AR'], 'val_uv_error_p
 
 : >"$OUT/table4.jsonl"
 arm full "$REFERENCE"
-arm no_sap runs/cpu_nosap --config.model.use_sap=False
-arm no_marq runs/cpu_nomarq --config.model.use_marq=False
+arm nosap runs/cpu_nosap --config.model.use_sap=False
+arm nomarq runs/cpu_nomarq --config.model.use_marq=False
