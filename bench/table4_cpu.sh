@@ -2,9 +2,9 @@
 # The paper's Table 4 at the cpu scale: SAP and MARQ on or off, each trained for the first STEP steps of the
 # same schedule (--config.stop_at_step, docs/TRAINING.md), then AR on the embedded novel-object test set and
 # the validation error at STEP. The full model's arm is REFERENCE's own checkpoint at STEP when it kept one
-# (a recipe run keeps them all), else it is trained like the others. TRAIN_FLAGS fixes the schedule.
-#   STEP=1200 TRAIN_FLAGS="--config.batch_size=4 --config.total_steps=4800 --config.optim.warmup_steps=200" \
-#     bash bench/table4_cpu.sh runs/cpu_b4 results/table4
+# (a recipe run keeps them all), else it is trained like the others. TRAIN_FLAGS (optional) are added to every
+# arm's training command, e.g. to ablate another schedule than configs/cpu.py's.
+#   STEP=1200 bash bench/table4_cpu.sh runs/cpu results/table4
 set -euo pipefail
 REFERENCE=${1:-runs/cpu}
 OUT=${2:-results/table4}
