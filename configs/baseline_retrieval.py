@@ -4,8 +4,8 @@ The pose of the reference most similar to the query by global descriptor (pooled
 the checkpoint's encoder) among the same S references MixRI gets (eval.retrieval_among = 'references'; 'bank'
 retrieves among all 162 bank views instead, a template baseline with 7-40x more views than S), the in-plane
 rotation that best aligns its feature map with the query's, and the translation from the detection box and the
-view's distance (mixri_jax/evaluate/baseline.py). The scale is the
-argument: `configs/baseline_retrieval.py:cpu` evaluates a `configs/cpu.py` checkpoint.
+view's distance (mixri_jax/evaluate/baseline.py). The scale is the argument: `configs/baseline_retrieval.py:cpu`
+evaluates a `configs/cpu.py` checkpoint.
 """
 from configs import cpu, paper, tiny
 

@@ -152,9 +152,9 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
         if pending is not None:
           writer.write(pending[0], finish(*pending))
         pending = (step, metrics)
-        out_of_time = step == stop or (deadline is not None and _agree(time.perf_counter() > deadline))
+        stopping = step == stop or (deadline is not None and _agree(time.perf_counter() > deadline))
         evaluate = step % config.eval_every == 0
-        save = step % config.checkpoint_every == 0 or step == total or out_of_time
+        save = step % config.checkpoint_every == 0 or step == total or stopping
         if evaluate or save:  # the state about to be used has to be known good first
           record = finish(*pending)
           pending = None
@@ -167,7 +167,7 @@ def _train(config, workdir, mesh, manager, state, next_batch, loss_fn, optimizer
           if save:
             checkpoints.save(manager, state)
           clock += time.perf_counter() - paused  # evaluation and saving are not training time
-        if out_of_time and step < total:
+        if stopping and step < total:
           logging.info('stopped by train_minutes (%g) or stop_at_step (%d) at step %d of %d: saved; the same '
                        'command without them continues', config.train_minutes, config.stop_at_step, step, total)
           break
