@@ -9,10 +9,8 @@ OUT=$2
 CONFIG=${3:-configs/cpu.py}
 PY=${PY:-.venv/bin/python}
 EVERY=${EVERY:-400}
-read -r DATASET DETECTIONS < <($PY -c "
-from mixri_jax.config import load_config
-from mixri_jax.datasets import embedded
-print(*embedded.ensure_bop_test_set(load_config('$CONFIG'), progress=False))")
+source "$(dirname "$0")/bop_set.sh"
+embedded_bop_set "$CONFIG"
 SCRATCH=$(mktemp -d)
 trap 'rm -rf "$SCRATCH"' EXIT
 mkdir -p "$(dirname "$OUT")"

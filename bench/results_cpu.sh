@@ -7,10 +7,8 @@ WORKDIR=${1:-runs/cpu}
 OUT=${2:-results/cpu}
 PY=${PY:-.venv/bin/python}
 mkdir -p "$OUT"
-read -r DATASET DETECTIONS < <($PY -c "
-from mixri_jax.config import load_config
-from mixri_jax.datasets import embedded
-print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py'), progress=False))")
+source "$(dirname "$0")/bop_set.sh"
+embedded_bop_set configs/cpu.py
 
 run() {  # NAME CONFIG [eval.py flags...]
   local name=$1 config=$2; shift 2

@@ -12,10 +12,8 @@ PY=${PY:-.venv/bin/python}
 STEP=${STEP:-1200}
 read -r -a FLAGS <<<"${TRAIN_FLAGS:-}"
 mkdir -p "$OUT"
-read -r DATASET DETECTIONS < <($PY -c "
-from mixri_jax.config import load_config
-from mixri_jax.datasets import embedded
-print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py'), progress=False))")
+source "$(dirname "$0")/bop_set.sh"
+embedded_bop_set configs/cpu.py
 
 arm() {  # NAME (letters and digits: a BOP method name) WORKDIR [model overrides...]: trains WORKDIR to STEP unless it has that checkpoint, then scores it
   local name=$1 workdir=$2; shift 2

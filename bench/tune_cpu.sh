@@ -8,10 +8,8 @@ WORKDIR=${1:-runs/cpu}
 OUT=${2:-results/cpu_tune}
 PY=${PY:-.venv/bin/python}
 mkdir -p "$OUT"
-read -r DATASET DETECTIONS < <($PY -c "
-from mixri_jax.config import load_config
-from mixri_jax.datasets import embedded
-print(*embedded.ensure_bop_test_set(load_config('configs/cpu.py', {'seed': 1}), progress=False))")
+source "$(dirname "$0")/bop_set.sh"
+embedded_bop_set configs/cpu.py 1
 
 for px in ${THRESHOLDS:-4 8 12 16 24}; do
   $PY eval.py --config configs/cpu.py --workdir "$WORKDIR" --dataset_dir "$DATASET" --detections "$DETECTIONS" \
