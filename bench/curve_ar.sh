@@ -2,7 +2,7 @@
 # AR on the embedded novel-object BOP test set at every checkpoint kept in CKPTS (copies of a run's
 # checkpoints/<step> folders, see RESULTS.md) whose step is a multiple of EVERY (default 400), through eval.py;
 # one JSON line per step into OUT.
-#   [EVERY=400] bash bench/curve_ar.sh runs/cpu_ckpts results/cpu/curve_ar.jsonl [configs/cpu.py]
+#   [EVERY=400] bash bench/curve_ar.sh runs/cpu/checkpoints results/cpu/curve_ar.jsonl [configs/cpu.py]
 set -euo pipefail
 CKPTS=$1
 OUT=$2
