@@ -17,6 +17,7 @@ def get_config(arg=None):
   c.model.saf_iters = 1
   c.model.marq_iters = 1
   c.model.head_channels = 8
+  c.model.softargmax_radius = 2.0        # a 3 x 3 window: 5 cells span most of the 14 x 14 map (RESULTS.md)
   c.data.synthetic_objects = 60
   c.data.synthetic_images = 600
   c.data.synthetic_height = 240
@@ -37,5 +38,6 @@ def get_config(arg=None):
   c.keep_checkpoints = 24                 # all of them: the learning curve and the Table 4 budgets use them
   c.eval_every = 200
   c.eval.num_refs = 8
+  c.eval.num_points = 240                 # the paper's N at test time; training uses 120 for speed
   c.eval.ransac_reproj_px = 16.0          # chosen on a held-out BOP set of other objects (bench/tune_cpu.sh)
   return c

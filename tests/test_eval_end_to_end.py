@@ -15,6 +15,7 @@ from eval_bop_dataset import small_bop_dataset
 from mixri_jax.bop import csv_io
 from mixri_jax.config import load_config
 from mixri_jax.evaluate.network import Network, init_params, restore_params
+from mixri_jax.evaluate.onboarding import onboard
 from mixri_jax.evaluate.run import evaluate, format_scores
 from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints
@@ -113,3 +114,11 @@ def test_missing_model_stops_eval_py_with_one_line_naming_it(dataset, tmp_path):
       cwd=ROOT, capture_output=True, text=True, timeout=120)
   assert result.returncode != 0
   assert missing in result.stderr.strip().splitlines()[-1]
+
+
+def test_eval_num_points_sets_the_correspondences_of_every_reference_set(dataset):
+  obj_id = min(int(name[4:10]) for name in os.listdir(os.path.join(dataset, 'models')) if name.endswith('.ply'))
+  train_n = load_config('configs/tiny.py').num_points
+  for test_n, expected in ((0, train_n), (train_n + 9, train_n + 9)):
+    obj = onboard(obj_id, dataset, load_config('configs/tiny.py', {'eval.num_points': test_n}))
+    assert obj.fps.points.shape == (expected, 3) and obj.fps.uv.shape[1:] == (expected, 2)

@@ -14,7 +14,7 @@ import ml_collections
 import numpy as np
 
 from mixri_jax.evaluate import baseline, descriptors
-from mixri_jax.evaluate.onboarding import reference_crop, retrieved_references
+from mixri_jax.evaluate.onboarding import num_points, reference_crop, retrieved_references
 from mixri_jax.evaluate.poses import estimate_pose
 from mixri_jax.evaluate.references import References
 
@@ -41,14 +41,14 @@ def warm_up(network, count: int, config: ml_collections.ConfigDict) -> None:
   """Compiles every batch size that `count` detections will use, so that no image's time includes it."""
   if network is None or count == 0:
     return
-  size, num_refs, num_points = config.image_size, num_references(config), config.num_points
+  size, num_refs, points = config.image_size, num_references(config), num_points(config)
   crops = np.zeros((1, size, size, 3), np.uint8)
   if config.eval.references == 'retrieval' or config.eval.method == 'retrieval':
     network.encode.prepare(count, crops)
   if config.eval.method == 'network':
     network.predict.prepare(count, crops, np.zeros((1, num_refs, size, size, 3), np.uint8),
-                            np.zeros((1, num_refs, num_points, 2), np.float32),
-                            np.zeros((1, num_refs, num_points), np.float32))
+                            np.zeros((1, num_refs, points, 2), np.float32),
+                            np.zeros((1, num_refs, points), np.float32))
 
 
 def select_references(network, objects: dict, detections, crops, config) -> list[References]:

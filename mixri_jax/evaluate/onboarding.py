@@ -38,6 +38,11 @@ def object_rng(seed: int, obj_id: int, anchor: int = -1) -> np.random.Generator:
   return np.random.default_rng([seed, obj_id, anchor + 1])
 
 
+def num_points(config: ml_collections.ConfigDict) -> int:
+  """N at test time: eval.num_points, or the training N (config.num_points) where that is 0."""
+  return config.eval.num_points or config.num_points
+
+
 def reference_crop(bank: refs.RefBank, view: int, config: ml_collections.ConfigDict) -> QueryCrop:
   """Bank view `view` cropped as a query would be, around its mask box (SPEC 4)."""
   box = cnos.bbox_of_mask(bank.mask[view])
@@ -58,7 +63,7 @@ def onboard(obj_id: int, dataset_dir: str, config: ml_collections.ConfigDict, ne
   if c.references == 'fps':  # the retrieval baseline retrieves among these too (eval.retrieval_among)
     rng = object_rng(config.seed, obj_id)
     views = references.fps_views(bank, c.num_refs, rng)
-    obj.fps = references.correspond_views(bank, views, config.num_points, rng, config.data.occlusion_tau,
+    obj.fps = references.correspond_views(bank, views, num_points(config), rng, config.data.occlusion_tau,
                                           config.data.erode_iterations)
   if c.references == 'retrieval' or c.method == 'retrieval':
     crops = np.stack([reference_crop(bank, v, config).rgb for v in range(len(bank))])
@@ -71,6 +76,6 @@ def retrieved_references(obj: OnboardedObject, anchor: int, config: ml_collectio
   if anchor not in obj.retrieved:
     views = references.neighbour_views(obj.bank, anchor, config.eval.retrieval_neighbours)
     obj.retrieved[anchor] = references.correspond_views(
-        obj.bank, views, config.num_points, object_rng(config.seed, obj.obj_id, anchor),
+        obj.bank, views, num_points(config), object_rng(config.seed, obj.obj_id, anchor),
         config.data.occlusion_tau, config.data.erode_iterations)
   return obj.retrieved[anchor]
