@@ -104,6 +104,7 @@ def get_config(arg=None):
   c.eval = ml_collections.ConfigDict()
   c.eval.num_refs = 12                    # S at test time: 12 or 24
   c.eval.num_points = 0                   # N at test time; 0 = num_points, the training N
+  c.eval.softargmax_radius = 0.0          # soft-argmax window at test time, cells; 0 = model.softargmax_radius
   c.eval.tau_occ = 0.8                    # use points with sigmoid(occ_logit) <= tau_occ
   c.eval.ransac_reproj_px = 8.0           # in crop pixels
   c.eval.ransac_iters = 200

@@ -9,15 +9,18 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from eval_bop_dataset import small_bop_dataset
+from random_batch import random_batch
 from mixri_jax.bop import csv_io
 from mixri_jax.config import load_config
 from mixri_jax.evaluate.network import Network, init_params, restore_params
 from mixri_jax.evaluate.onboarding import onboard
 from mixri_jax.evaluate.run import evaluate, format_scores
 from mixri_jax.model import MixRI
+from mixri_jax.model.grid import cells_to_pixels, soft_argmax
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
 
@@ -122,3 +125,14 @@ def test_eval_num_points_sets_the_correspondences_of_every_reference_set(dataset
   for test_n, expected in ((0, train_n), (train_n + 9, train_n + 9)):
     obj = onboard(obj_id, dataset, load_config('configs/tiny.py', {'eval.num_points': test_n}))
     assert obj.fps.points.shape == (expected, 3) and obj.fps.uv.shape[1:] == (expected, 2)
+
+
+def test_eval_softargmax_radius_sets_the_window_of_the_predicted_locations(params):
+  config = load_config('configs/tiny.py', {'eval.softargmax_radius': 1.0, 'eval.batch_sizes': (2,)})
+  batch = random_batch(config)
+  inputs = [batch[k] for k in ('query', 'refs', 'ref_uv', 'ref_occ')]
+  outputs = MixRI(config.model).apply({'params': params}, *inputs)
+  uv = Network(config, params).predict(*inputs)['uv']
+  argmax = soft_argmax(outputs['heatmap'], config.model.softargmax_temperature, 1.0)  # radius 1: the argmax cell
+  np.testing.assert_allclose(uv, cells_to_pixels(argmax, 8), atol=1e-4)
+  assert np.abs(uv - outputs['uv']).max() > 0.5  # the model's own radius (5) averages a wider window

@@ -64,6 +64,14 @@ def _shapes(tree) -> dict:
           for path, leaf in jax.tree.leaves_with_path(tree)}
 
 
+def inference_model(config: ml_collections.ConfigDict) -> MixRI:
+  """MixRI as evaluated: config.model, its soft-argmax radius replaced by eval.softargmax_radius where that is set
+  (the window is a test-time choice: it has no parameters)."""
+  model_config = config.model.copy_and_resolve_references()
+  model_config.softargmax_radius = config.eval.softargmax_radius or model_config.softargmax_radius
+  return MixRI(model_config)
+
+
 class Network:
   """MixRI's forward pass and encoder over any number of samples, padded to config.eval.batch_sizes.
 
@@ -73,7 +81,7 @@ class Network:
   """
 
   def __init__(self, config: ml_collections.ConfigDict, params):
-    model = MixRI(config.model)
+    model = inference_model(config)
 
     def forward(params, query, refs, ref_uv, ref_occ):
       outputs = model.apply({'params': params}, query, refs, ref_uv, ref_occ)
