@@ -19,6 +19,6 @@ run() {  # NAME [config overrides...]
   echo "$name: $(cut -c1-120 "$OUT/$name.json")"
 }
 
-for r in ${RADII:-1 2 3 5}; do run "radius${r/./}" --config.model.softargmax_radius=$r; done
+for r in ${RADII:-1 2 3 5}; do run "radius${r/./}" --config.eval.softargmax_radius=$r; done
 for px in ${THRESHOLDS:-4 8 12 16 24}; do run "ransac$px" --config.eval.ransac_reproj_px=$px; done
 for n in ${POINTS:-120 240}; do run "points$n" --config.eval.num_points=$n; done
