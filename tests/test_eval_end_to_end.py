@@ -1,6 +1,7 @@
 """eval.py end to end on a small synthetic BOP set with an untrained tiny network: MixRI (restored from a
 checkpoint), MixRI+ (retrieved references) and the retrieval baseline run, write CSVs that the BOP reader
-loads, and print AR; bad input stops with one line naming the file."""
+loads, and print AR; bad input stops with one line naming the file; the test-time N and soft-argmax window
+(eval.num_points, eval.softargmax_radius) reach the references and the predictions."""
 import json
 import os
 import shutil
