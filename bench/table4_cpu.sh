@@ -2,8 +2,9 @@
 # The paper's Table 4 at the cpu scale: SAP and MARQ on or off, each trained for the first STEP steps of the
 # same schedule (--config.stop_at_step, docs/TRAINING.md), then AR on the embedded novel-object test set and
 # the validation error at STEP. The full model's arm is REFERENCE's own checkpoint at STEP when it kept one
-# (a recipe run keeps them all), else it is trained like the others. TRAIN_FLAGS (optional) are added to every
-# arm's training command, e.g. to ablate another schedule than configs/cpu.py's.
+# (a recipe run keeps them all), else it is trained like the others; the other arms train beside it, in
+# REFERENCE_nosap and REFERENCE_nomarq. TRAIN_FLAGS (optional) are added to every arm's training command, e.g.
+# to ablate another schedule than configs/cpu.py's.
 #   STEP=1200 bash bench/table4_cpu.sh runs/cpu results/table4
 set -euo pipefail
 REFERENCE=${1:-runs/cpu}
@@ -36,5 +37,5 @@ print(json.dumps({'arm': '$name', 'step': $STEP, 'AR': ar['AR'], 'val_uv_error_p
 
 : >"$OUT/table4.jsonl"
 arm full "$REFERENCE"
-arm nosap runs/cpu_nosap --config.model.use_sap=False
-arm nomarq runs/cpu_nomarq --config.model.use_marq=False
+arm nosap "${REFERENCE}_nosap" --config.model.use_sap=False
+arm nomarq "${REFERENCE}_nomarq" --config.model.use_marq=False
