@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # AR on the embedded novel-object BOP test set at every checkpoint kept in CKPTS (copies of a run's
 # checkpoints/<step> folders, see RESULTS.md) whose step is a multiple of EVERY (default 400), through eval.py;
-# one JSON line per step into OUT.
+# one JSON line per step into OUT. SEED=1 scores the held-out BOP set instead (bench/bop_set.sh).
 #   [EVERY=400] bash bench/curve_ar.sh runs/cpu/checkpoints results/cpu/curve_ar.jsonl [configs/cpu.py]
 set -euo pipefail
 CKPTS=$1
@@ -10,7 +10,7 @@ CONFIG=${3:-configs/cpu.py}
 PY=${PY:-.venv/bin/python}
 EVERY=${EVERY:-400}
 source "$(dirname "$0")/bop_set.sh"
-embedded_bop_set "$CONFIG"
+embedded_bop_set "$CONFIG" "${SEED:-}"
 SCRATCH=$(mktemp -d)
 trap 'rm -rf "$SCRATCH"' EXIT
 mkdir -p "$(dirname "$OUT")"

@@ -2,7 +2,8 @@
 # Test-time settings chosen on held-out data: a trained configs/cpu.py run (WORKDIR) on a second embedded BOP
 # set of 10 novel objects (seed 1: other shapes, textures and scenes than the test set's seed 0, none seen in
 # training), through eval.py: each of the soft-argmax radius (cells), the RANSAC threshold (crop pixels) and the
-# number of points at test time in turn, the others at the recipe's values. The recipe uses the best of each.
+# number of points at test time in turn, the others at the recipe's values (the recipe uses the best of each);
+# then S = 12 and 24.
 #   bash bench/tune_cpu.sh runs/cpu results/cpu_tune
 set -euo pipefail
 WORKDIR=${1:-runs/cpu}
@@ -22,3 +23,4 @@ run() {  # NAME [config overrides...]
 for r in ${RADII:-1 2 3 5}; do run "radius${r/./}" --config.eval.softargmax_radius=$r; done
 for px in ${THRESHOLDS:-4 8 12 16 24}; do run "ransac$px" --config.eval.ransac_reproj_px=$px; done
 for n in ${POINTS:-120 240}; do run "points$n" --config.eval.num_points=$n; done
+for s in ${REFS:-12 24}; do run "refs$s" --num_refs $s; done
