@@ -1,27 +1,31 @@
 """The main job on the embedded default data, end to end: `make demo` (python -m mixri_jax.demo).
 
-Generates a small synthetic training set and a BOP test set of novel objects, trains configs/cpu.py for a
-bounded time, evaluates the trained network, the retrieval baseline and the oracle-correspondence upper bound
-with the same evaluation code, prints the AR table and writes pictures.
+Evaluates the parameters shipped for the config (pretrained/NAME.msgpack, mixri_jax/pretrained.py) on a BOP
+test set of novel objects it generates: the network, the retrieval baseline and the oracle-correspondence upper
+bound with the same evaluation code; prints the AR table and writes pictures. With --train or
+--config.train_minutes, or where no parameters are shipped for the config, it first generates the synthetic
+training set and trains the config for a bounded time, then evaluates the trained network instead.
 
-  python -m mixri_jax.demo [--workdir runs/demo] [--config configs/cpu.py] [--config.train_minutes=20]
+  python -m mixri_jax.demo [--config configs/cpu.py] [--train] [--config.train_minutes=20] [--workdir DIR]
 
-The training budget is config.train_minutes, 20 minutes unless the command line sets it; 60 minutes is the
-whole cpu recipe (RESULTS.md), and 0 trains config.total_steps. Running the same command again continues the
-training from its last checkpoint.
+Each config has its own training directory, runs/demo-NAME, NAME the config file's name followed by a hash of
+the overrides a resumed run may not change (train.loop.RESUME_MAY_CHANGE), so demos of different models never
+share checkpoints; running the same command again continues its training. The training budget is
+config.train_minutes, 20 minutes unless the command line sets it; 60 minutes is the whole cpu recipe
+(RESULTS.md), and 0 trains config.total_steps.
 """
+import hashlib
+import json
 import os
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+import ml_collections
 
+from mixri_jax import pretrained
 from mixri_jax.datasets.preparation import embedded
-from mixri_jax.evaluate.run import evaluate
-from mixri_jax.train.loop import train_and_evaluate
-
-_CONFIG = config_flags.DEFINE_config_file('config', 'configs/cpu.py', 'Experiment config file.', lock_config=True)
-_WORKDIR = flags.DEFINE_string('workdir', 'runs/demo', 'Training directory (resumed when it exists).')
-_OUT = flags.DEFINE_string('out', 'runs/demo/results', 'Folder for result CSVs and pictures.')
+from mixri_jax.evaluate.network import restore_params
+from mixri_jax.evaluate.run import BopEvaluator, needs_network
+from mixri_jax.model import MixRI
+from mixri_jax.train.loop import RESUME_MAY_CHANGE, train_and_evaluate
 
 DEFAULT_MINUTES = 20.0  # config.train_minutes of the demo where --config.train_minutes does not set it
 METHODS = (  # (row label, CSV method name, eval overrides)
@@ -31,35 +35,104 @@ METHODS = (  # (row label, CSV method name, eval overrides)
 )
 
 
-def main(argv):
-  del argv
-  config = _CONFIG.value
-  if 'train_minutes' not in config_flags.get_override_values(flags.FLAGS['config']):
-    config.train_minutes = DEFAULT_MINUTES
-  os.makedirs(_OUT.value, exist_ok=True)
-  logging.info('Preparing the embedded training set and the novel-object test set')
-  embedded.ensure_synthetic(config)
-  dataset_dir, detections = embedded.ensure_bop_test_set(config)
+def demo_name(config_file: str, overrides: dict) -> str:
+  """'cpu' for configs/cpu.py; 'cpu-HASH' where overrides change a field a resumed run may not change."""
+  fixed = sorted((key, repr(value)) for key, value in overrides.items()
+                 if not any(key == f or key.startswith(f + '.') for f in RESUME_MAY_CHANGE))
+  name = pretrained.config_name(config_file)
+  if not fixed:
+    return name
+  return f'{name}-{hashlib.sha1(json.dumps(fixed).encode()).hexdigest()[:8]}'
 
-  train_and_evaluate(config, _WORKDIR.value)
 
-  rows = []
+def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str, detections: str, out: str,
+                     progress: bool = True) -> list:
+  """[(row label, scores)] of METHODS on the BOP set with `params`; CSVs in `out`, MixRI's pictures in
+  out/vis-mixri. The evaluators share their checked inputs and compiled network."""
+  shared, rows = {}, []
   for label, name, overrides in METHODS:
     run_config = config.copy_and_resolve_references()
     run_config.unlock()
     run_config.eval.update(overrides)
-    vis_dir = os.path.join(_OUT.value, f'vis-{name}') if name == 'mixri' else None
-    output = os.path.join(_OUT.value, f'{name}_synth-test.csv')
-    scores = evaluate(run_config, _WORKDIR.value, dataset_dir, detections, output, vis_dir=vis_dir)
+    evaluator = BopEvaluator(run_config, dataset_dir, detections, progress=progress, shared=shared)
+    vis_dir = os.path.join(out, f'vis-{name}') if name == 'mixri' else None
+    output = os.path.join(out, f'{name}_synth-test.csv')
+    _, scores = evaluator.run(params if needs_network(run_config) else None, output, vis_dir=vis_dir)
     rows.append((label, scores))
+  return rows
 
-  print(f'\nNovel objects (embedded synthetic BOP test set, CNOS-format detections, S = {config.eval.num_refs})')
-  print(f'{"method":26s} {"AR":>6s} {"VSD":>6s} {"MSSD":>6s} {"MSPD":>6s}  s/image')
+
+def format_table(rows: list, num_refs: int, source: str, out: str) -> str:
+  lines = [f'\nNovel objects (embedded synthetic BOP test set, CNOS-format detections, S = {num_refs})',
+           f'params: {source}',
+           f'{"method":26s} {"AR":>6s} {"VSD":>6s} {"MSSD":>6s} {"MSPD":>6s}  s/image']
   for label, s in rows:
     vsd = '  -   ' if s['AR_VSD'] is None else f'{s["AR_VSD"]:6.3f}'
-    print(f'{label:26s} {s["AR"]:6.3f} {vsd} {s["AR_MSSD"]:6.3f} {s["AR_MSPD"]:6.3f}  {s["seconds_per_image"]:.2f}')
-  print(f'\nCSVs and pictures: {_OUT.value}')
+    lines.append(f'{label:26s} {s["AR"]:6.3f} {vsd} {s["AR_MSSD"]:6.3f} {s["AR_MSPD"]:6.3f}  '
+                 f'{s["seconds_per_image"]:.2f}')
+  return '\n'.join(lines + [f'\nCSVs and pictures: {out}'])
+
+
+def _shipped_source(path: str) -> str:
+  info = pretrained.info_path(path)
+  if not os.path.exists(info):
+    return os.path.relpath(path)
+  with open(info) as f:
+    record = json.load(f)
+  return f'{os.path.relpath(path)} (step {record.get("step")}, commit {record.get("commit")})'
+
+
+def run(config: ml_collections.ConfigDict, config_file: str, overrides: dict, train: bool = False,
+        workdir: str | None = None, out: str | None = None, params_path: str | None = None,
+        progress: bool = True) -> list:
+  """The demo: evaluates the shipped params of the config, or trains first (`train`, train_minutes among the
+  overrides, or no params file at `params_path`, by default pretrained/NAME.msgpack). Prints the table and
+  returns evaluate_methods' rows. `config` is changed only in train_minutes (DEFAULT_MINUTES when unset)."""
+  name = demo_name(config_file, overrides)
+  workdir = workdir or os.path.join('runs', f'demo-{name}')
+  out = out or os.path.join(workdir, 'results')
+  params_path = params_path or os.path.join(pretrained.DIRECTORY, f'{name}.msgpack')
+  train = train or 'train_minutes' in overrides
+  if not train and not os.path.exists(params_path):
+    print(f'no shipped parameters found at {os.path.relpath(params_path)}: training {config_file} in {workdir} '
+          'instead', flush=True)
+    train = True
+  dataset_dir, detections = embedded.ensure_bop_test_set(config, progress)
+  if train:
+    if 'train_minutes' not in overrides:
+      config.train_minutes = DEFAULT_MINUTES
+    embedded.ensure_synthetic(config, progress)
+    train_and_evaluate(config, workdir)
+    params, step = restore_params(MixRI(config.model), config, workdir)
+    source = f'trained in {workdir} (step {step})'
+  else:
+    params = pretrained.load(params_path, config)
+    source = _shipped_source(params_path)
+  os.makedirs(out, exist_ok=True)
+  rows = evaluate_methods(config, params, dataset_dir, detections, out, progress)
+  print(format_table(rows, config.eval.num_refs, source, out))
+  return rows
 
 
 if __name__ == '__main__':
-  app.run(main)
+  from absl import app, flags
+  from ml_collections import config_flags
+
+  from mixri_jax import user_errors
+
+  _CONFIG = config_flags.DEFINE_config_file('config', 'configs/cpu.py', 'Experiment config file.', lock_config=True)
+  _TRAIN = flags.DEFINE_bool('train', False, 'Train (or continue training) instead of evaluating the shipped '
+                             'params; --config.train_minutes implies it.')
+  _WORKDIR = flags.DEFINE_string('workdir', None, 'Training directory (resumed when it exists); default '
+                                 'runs/demo-NAME.')
+  _OUT = flags.DEFINE_string('out', None, 'Folder for result CSVs and pictures; default WORKDIR/results.')
+  _PRETRAINED = flags.DEFINE_string('pretrained', None, 'Shipped params file; default pretrained/NAME.msgpack.')
+
+  def _main(argv):
+    if len(argv) > 1:
+      raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+    flag = flags.FLAGS['config']
+    run(_CONFIG.value, config_flags.get_config_filename(flag), config_flags.get_override_values(flag),
+        train=_TRAIN.value, workdir=_WORKDIR.value, out=_OUT.value, params_path=_PRETRAINED.value)
+
+  user_errors.run(_main, 'mixri_jax.demo')

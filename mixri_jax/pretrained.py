@@ -1,0 +1,163 @@
+"""Shipped parameters: a trained run's params in one file, PATH.msgpack, and its provenance in PATH.json.
+
+  python -m mixri_jax.pretrained --config configs/cpu.py --workdir runs/cpu --out pretrained/cpu.msgpack \
+    [--config.field=value ...] [--train_command 'python train.py ...']
+
+The params file is flax.serialization.msgpack_serialize of the params pytree: flax's own format, it keeps the
+nested module names exactly as the model builds them and holds only arrays (nothing executes when it is read,
+unlike a pickle). The JSON beside it records the config file and the overrides of the export command, the
+training command, the step, the commit, the validation metrics at or before that step, the number of
+parameters and the file's sha256.
+
+`export` reads the newest checkpoint of WORKDIR that restores and verifies against the checksums the trainer
+recorded (evaluate/network.restore_params over train/checkpoints' format), read-only: it may run beside the
+training that writes them. `load` checks the file against the model built from the config.
+"""
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+
+import jax
+import ml_collections
+import numpy as np
+from flax import serialization
+
+from mixri_jax.evaluate.network import init_params, restore_params
+from mixri_jax.model import MixRI
+from mixri_jax.train.metrics import read_metrics
+
+REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DIRECTORY = os.path.join(REPOSITORY, 'pretrained')
+
+
+def config_name(config_file: str) -> str:
+  """'configs/cpu.py' -> 'cpu'; 'configs/paper.py:arg' -> 'paper-arg'."""
+  path, _, arg = config_file.partition(':')
+  name = os.path.splitext(os.path.basename(path))[0]
+  return f'{name}-{arg}' if arg else name
+
+
+def default_path(config_file: str) -> str:
+  """Where the parameters shipped for a config file lie: REPOSITORY/pretrained/NAME.msgpack."""
+  return os.path.join(DIRECTORY, config_name(config_file) + '.msgpack')
+
+
+def info_path(path: str) -> str:
+  """The provenance JSON beside a params file: PATH with .json for its extension."""
+  return os.path.splitext(path)[0] + '.json'
+
+
+def _sha256(path: str) -> str:
+  digest = hashlib.sha256()
+  with open(path, 'rb') as f:
+    for block in iter(lambda: f.read(1 << 20), b''):
+      digest.update(block)
+  return digest.hexdigest()
+
+
+def _commit() -> str | None:
+  """The repository's HEAD commit, '+dirty' appended where tracked files differ from it; None outside git."""
+  try:
+    head = subprocess.run(['git', 'rev-parse', 'HEAD'], cwd=REPOSITORY, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    dirty = subprocess.run(['git', 'status', '--porcelain', '--untracked-files=no'], cwd=REPOSITORY,
+                           capture_output=True, text=True, check=True).stdout.strip()
+  except (OSError, subprocess.CalledProcessError):
+    return None
+  return head + ('+dirty' if dirty else '')
+
+
+def validation_at(workdir: str, step: int) -> dict | None:
+  """The newest record of WORKDIR/metrics.jsonl at or before `step` with validation metrics (val_*, bop_*):
+  {'step': ..., name: value}; None where there is none."""
+  for record in reversed(read_metrics(workdir)):
+    scores = {k: v for k, v in record.items() if k.startswith(('val_', 'bop_'))}
+    if record['step'] <= step and scores:
+      return {'step': record['step'], **scores}
+  return None
+
+
+def _flat(tree) -> dict:
+  """{'encoder/stem/kernel': leaf, ...} of a nested dict of arrays."""
+  return {'/'.join(str(getattr(k, 'key', k)) for k in path): leaf
+          for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_file: str = '',
+           overrides: dict | None = None, train_command: str = '') -> dict:
+  """Writes the params of WORKDIR's newest verified checkpoint to `out` and the provenance JSON beside it;
+  returns that JSON's dict. FileNotFoundError where WORKDIR has no checkpoint."""
+  if config.eval.random_init:
+    raise ValueError('eval.random_init: export ships trained params; unset it')
+  params, step = restore_params(MixRI(config.model), config, workdir)
+  params = jax.tree.map(np.asarray, jax.device_get(params))
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  temporary = out + '.tmp'
+  with open(temporary, 'wb') as f:
+    f.write(serialization.msgpack_serialize(params))
+  os.replace(temporary, out)  # a reader never sees half a file
+  overrides = {k: v if isinstance(v, (bool, int, float, str, type(None))) else repr(v)
+               for k, v in (overrides or {}).items()}
+  command = train_command or shlex.join(['python', 'train.py', '--config', config_file or '?', '--workdir',
+                                         str(workdir)] + [f'--config.{k}={v}' for k, v in overrides.items()])
+  info = {'params': os.path.basename(out), 'sha256': _sha256(out),
+          'num_params': int(sum(leaf.size for leaf in jax.tree.leaves(params))),
+          'config': config_file, 'overrides': overrides, 'train_command': command, 'workdir': str(workdir),
+          'step': int(step), 'commit': _commit(), 'validation': validation_at(workdir, step)}
+  with open(info_path(out), 'w') as f:
+    json.dump(info, f, indent=2)
+    f.write('\n')
+  return info
+
+
+def load(path: str, config: ml_collections.ConfigDict):
+  """The params pytree of `path`, checked against the model built from `config` (every name, shape and dtype)
+  and, where the JSON beside it records one, against its sha256. ValueError naming the file on a mismatch."""
+  with open(path, 'rb') as f:
+    data = f.read()
+  info = info_path(path)
+  if os.path.exists(info):
+    with open(info) as f:
+      recorded = json.load(f).get('sha256')
+    if recorded and hashlib.sha256(data).hexdigest() != recorded:
+      raise ValueError(f'{path}: its sha256 differs from the one {os.path.basename(info)} records (a damaged or '
+                       'replaced file)')
+  try:
+    params = serialization.msgpack_restore(data)
+  except Exception as error:  # pylint: disable=broad-except  (msgpack raises its own types for bad bytes)
+    raise ValueError(f'{path}: not a msgpack params file ({type(error).__name__})') from None
+  expected = _flat(jax.eval_shape(lambda: init_params(MixRI(config.model), config)))
+  saved = _flat(params) if isinstance(params, dict) else {}
+  for name in sorted(set(saved) | set(expected)):
+    have, want = saved.get(name), expected.get(name)
+    describe = lambda leaf: 'absent' if leaf is None else f'{leaf.dtype}{list(leaf.shape)}'
+    if have is None or want is None or tuple(have.shape) != tuple(want.shape) or have.dtype != want.dtype:
+      raise ValueError(f'{path}: its params do not fit config.model (is this the config they were trained '
+                       f'with?): {name} is {describe(have)} there, {describe(want)} here')
+  return params
+
+
+if __name__ == '__main__':
+  from absl import app, flags
+  from ml_collections import config_flags
+
+  from mixri_jax import user_errors
+
+  _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file the run was trained with.',
+                                            lock_config=True)
+  _WORKDIR = flags.DEFINE_string('workdir', None, 'Training directory whose newest verified checkpoint is exported.')
+  _OUT = flags.DEFINE_string('out', None, 'Params file to write (PATH.msgpack; PATH.json is written beside it).')
+  _TRAIN_COMMAND = flags.DEFINE_string('train_command', '', 'The command that trained the run, recorded in the '
+                                       'JSON; default: the train.py command of --config, --workdir and overrides.')
+  flags.mark_flags_as_required(['config', 'workdir', 'out'])
+
+  def _main(argv):
+    if len(argv) > 1:
+      raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+    info = export(_WORKDIR.value, _CONFIG.value, _OUT.value, config_flags.get_config_filename(flags.FLAGS['config']),
+                  config_flags.get_override_values(flags.FLAGS['config']), _TRAIN_COMMAND.value)
+    print(json.dumps(info, indent=2))
+
+  user_errors.run(_main, 'mixri_jax.pretrained')

@@ -1,0 +1,150 @@
+"""The demo and its shipped params (mixri_jax/demo.py, mixri_jax/pretrained.py): params exported from a
+checkpoint load back only into the model they fit, a damaged file is one line naming it; the demo evaluates
+shipped params without training, says in one line when there are none and trains instead, and demos of
+different models train in different workdirs."""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mixri_jax import demo, pretrained
+from mixri_jax.config import load_config
+from mixri_jax.evaluate.network import init_params
+from mixri_jax.model import MixRI
+from mixri_jax.train import checkpoints
+from mixri_jax.train.state import TrainState
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = os.path.join(ROOT, 'configs', 'tiny.py')
+
+pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
+
+
+@pytest.fixture(scope='module')
+def workdir(tmp_path_factory):
+  """A training directory whose only checkpoint (step 7) holds the tiny model's initial params."""
+  config = load_config(TINY)
+  path = str(tmp_path_factory.mktemp('run'))
+  manager = checkpoints.make_manager(path, keep=1)
+  checkpoints.save(manager, TrainState(jnp.int32(7), init_params(MixRI(config.model), config), (),
+                                       jax.random.PRNGKey(0)))
+  manager.wait_until_finished()
+  manager.close()
+  with open(os.path.join(path, 'metrics.jsonl'), 'w') as f:
+    f.write(json.dumps({'step': 6, 'val_loss': 1.5}) + '\n' + json.dumps({'step': 7, 'loss': 1.0}) + '\n')
+  return path
+
+
+@pytest.fixture(scope='module')
+def exported(workdir, tmp_path_factory):
+  out = str(tmp_path_factory.mktemp('pretrained') / 'tiny.msgpack')
+  info = pretrained.export(workdir, load_config(TINY), out, 'configs/tiny.py', {'total_steps': 7})
+  return out, info
+
+
+def test_demo_names_change_only_with_what_a_resumed_run_may_not_change():
+  assert demo.demo_name('configs/cpu.py', {}) == 'cpu'
+  assert demo.demo_name('configs/tiny.py', {'train_minutes': 0.3, 'total_steps': 2, 'eval.num_refs': 8,
+                                            'data.synthetic_dir': '/x'}) == 'tiny'
+  small, smaller = (demo.demo_name('configs/tiny.py', {'model.dim': d}) for d in (16, 8))
+  assert small.startswith('tiny-') and smaller.startswith('tiny-') and small != smaller
+  assert demo.demo_name('configs/paper.py:x', {}) == 'paper-x'
+
+
+def test_exported_params_load_back_with_their_provenance(workdir, exported):
+  out, info = exported
+  with open(pretrained.info_path(out)) as f:
+    assert json.load(f) == info
+  assert info['step'] == 7 and info['config'] == 'configs/tiny.py' and info['overrides'] == {'total_steps': 7}
+  assert info['validation'] == {'step': 6, 'val_loss': 1.5}
+  assert 'train.py --config configs/tiny.py' in info['train_command'] and info['params'] == 'tiny.msgpack'
+  config = load_config(TINY)
+  expected = init_params(MixRI(config.model), config)
+  assert info['num_params'] == sum(leaf.size for leaf in jax.tree.leaves(expected))
+  loaded = pretrained.load(out, config)
+  assert jax.tree.structure(loaded) == jax.tree.structure(expected)
+  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(expected)))
+
+
+def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(exported, tmp_path):
+  out, _ = exported
+  with pytest.raises(ValueError, match='do not fit config.model') as error:
+    pretrained.load(out, load_config(TINY, {'model.dim': 16}))
+  assert str(error.value).startswith(out + ': ') and '\n' not in str(error.value)
+  damaged = str(tmp_path / 'tiny.msgpack')
+  data = bytearray(open(out, 'rb').read())
+  data[len(data) // 2] ^= 0xFF
+  open(damaged, 'wb').write(bytes(data))
+  open(pretrained.info_path(damaged), 'w').write(open(pretrained.info_path(out)).read())
+  with pytest.raises(ValueError, match=f'^{damaged}: its sha256 differs'):
+    pretrained.load(damaged, load_config(TINY))
+  os.remove(pretrained.info_path(damaged))  # without its JSON: the bytes are still checked against the model
+  open(damaged, 'wb').write(b'not msgpack')
+  with pytest.raises(ValueError, match=f'^{damaged}: '):
+    pretrained.load(damaged, load_config(TINY))
+
+
+def test_export_without_a_checkpoint_names_the_directory(tmp_path):
+  with pytest.raises(FileNotFoundError, match='checkpoints: no checkpoint'):
+    pretrained.export(str(tmp_path), load_config(TINY), str(tmp_path / 'x.msgpack'))
+
+
+def _tiny(data, **overrides):
+  overrides = {'total_steps': 2, 'checkpoint_every': 2, 'eval_every': 2, 'data.synthetic_dir': str(data),
+               'eval.batch_sizes': (4,), 'eval.vis_count': 1, **overrides}
+  return load_config(TINY, overrides), overrides
+
+
+@pytest.mark.slow  # trains the tiny config twice
+def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_model_has_its_own_workdir(
+    tmp_path, monkeypatch, capsys):
+  monkeypatch.chdir(tmp_path)
+  data, shipped = tmp_path / 'data', str(tmp_path / 'pretrained' / 'tiny.msgpack')
+  config, overrides = _tiny(data)
+  trained = demo.run(config, 'configs/tiny.py', overrides, workdir=None, params_path=shipped, progress=False)
+  printed = capsys.readouterr().out
+  assert printed.splitlines()[0] == (f'no shipped parameters found at {os.path.relpath(shipped)}: training '
+                                     f'configs/tiny.py in {os.path.join("runs", "demo-tiny")} instead')
+  assert os.path.isdir(tmp_path / 'runs' / 'demo-tiny' / 'checkpoints')
+  assert 'trained in runs/demo-tiny (step 2)' in printed and [label for label, _ in trained] == [
+      'MixRI', 'retrieval baseline', 'oracle correspondences']
+  assert os.listdir(tmp_path / 'runs' / 'demo-tiny' / 'results' / 'vis-mixri')
+
+  # The exported checkpoint, dropped in place, is evaluated without training, to the same scores.
+  pretrained.export('runs/demo-tiny', config, shipped, 'configs/tiny.py', overrides)
+  config, _ = _tiny(data)
+  steps = sorted(os.listdir(tmp_path / 'runs' / 'demo-tiny' / 'checkpoints'))
+  shipped_rows = demo.run(config, 'configs/tiny.py', overrides, params_path=shipped, out=str(tmp_path / 'shipped'),
+                          progress=False)
+  printed = capsys.readouterr().out
+  assert 'no shipped parameters' not in printed and 'params: pretrained/tiny.msgpack (step 2' in printed
+  assert sorted(os.listdir(tmp_path / 'runs' / 'demo-tiny' / 'checkpoints')) == steps
+  assert [s['AR'] for _, s in shipped_rows] == [s['AR'] for _, s in trained]
+
+  # Another model: its own workdir, where one shared runs/demo used to refuse the first one's checkpoints.
+  config, overrides = _tiny(data, **{'model.dim': 16})
+  demo.run(config, 'configs/tiny.py', overrides, train=True, params_path=shipped, progress=False)
+  other = f'demo-{demo.demo_name("configs/tiny.py", overrides)}'
+  assert other != 'demo-tiny' and os.path.isdir(tmp_path / 'runs' / other / 'checkpoints')
+  assert 'no shipped parameters' not in capsys.readouterr().out
+
+
+@pytest.mark.slow  # command lines in subprocesses
+def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path):
+  out = str(tmp_path / 'tiny.msgpack')
+  result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
+                           '--workdir', workdir, '--out', out, '--config.total_steps=7'],
+                          cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+  assert result.returncode == 0, result.stderr[-2000:]
+  info = json.loads(open(pretrained.info_path(out)).read())
+  assert info['step'] == 7 and info['overrides'] == {'total_steps': 7} and info['config'] == 'configs/tiny.py'
+  pretrained.load(out, load_config(TINY))
+  result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
+                           '--workdir', str(tmp_path / 'none'), '--out', out],
+                          cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+  assert result.returncode == 1 and result.stderr.strip().splitlines()[-1].startswith('mixri_jax.pretrained: ')
