@@ -12,11 +12,14 @@ import numpy as np
 
 
 class PoseResult(NamedTuple):
-  """T_m2c [4, 4] float64 (metres); inlier_ratio = inliers / points used; num_points used; num_inliers."""
+  """T_m2c [4, 4] float64 (metres); inlier_ratio = inliers / points used; num_points used; num_inliers;
+  inliers: [N] bool over the N input points, RANSAC's inliers (False for points not used): those of OpenCV's
+  best minimal-sample model, so a few may lie a little beyond reproj_px of the refit pose T_m2c."""
   T_m2c: np.ndarray
   inlier_ratio: float
   num_points: int
   num_inliers: int
+  inliers: np.ndarray | None = None
 
 
 def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float = 8.0, iters: int = 200,
@@ -52,4 +55,6 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
   if T[2, 3] <= 0:
     return None
   num_points = int(use.sum())
-  return PoseResult(T, len(inliers) / num_points, num_points, int(len(inliers)))
+  inlier_mask = np.zeros(len(use), bool)
+  inlier_mask[np.flatnonzero(use)[np.asarray(inliers).reshape(-1)]] = True
+  return PoseResult(T, len(inliers) / num_points, num_points, int(len(inliers)), inlier_mask)

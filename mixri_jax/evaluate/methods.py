@@ -23,12 +23,15 @@ from mixri_jax.evaluate.references import References
 @dataclasses.dataclass(frozen=True)
 class Estimate:
   """The outcome of one detection. T_m2c: [4, 4] metres or None (no pose); score: for the CSV;
-  references: the references used (None for the baseline); uv [N, 2], occ_prob [N]: the matches PnP saw."""
+  references: the references used (None for the baseline); uv [N, 2], occ_prob [N]: the matches PnP saw;
+  inliers [N] bool: RANSAC's inliers, and num_points: the points PnP used (None without a PnP pose)."""
   T_m2c: np.ndarray | None
   score: float
   references: References | None = None
   uv: np.ndarray | None = None
   occ_prob: np.ndarray | None = None
+  inliers: np.ndarray | None = None
+  num_points: int | None = None
 
 
 def num_references(config: ml_collections.ConfigDict) -> int:
@@ -102,7 +105,8 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds) -> l
       estimates.append(Estimate(None, 0.0, refs, uv, occ_prob))
     else:
       ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0
-      estimates.append(Estimate(solved.T_m2c, d.score * ratio, refs, uv, occ_prob))
+      estimates.append(Estimate(solved.T_m2c, d.score * ratio, refs, uv, occ_prob, solved.inliers,
+                                solved.num_points))
   return estimates
 
 

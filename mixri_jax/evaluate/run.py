@@ -6,7 +6,9 @@ Per object (onboarding, not timed): model, bank, references. Per image: crops of
 to its last pose goes on each of its CSV lines (compilation and file reading excluded; detection time excluded,
 as in the paper's speed figures). A detection without a pose is logged and counted, never fatal; so is a
 detection, image or object whose input is broken (evaluate/failures.py). The CSV is then scored with the
-built-in BOP19 scorer.
+built-in BOP19 scorer. Beside the CSV, OUTPUT.errors.jsonl holds each evaluated detection's rotation,
+translation and inlier errors against the gt instance it matches (evaluate/error_report.py); their summary
+goes into the scores as 'errors'.
 """
 import collections
 import json
@@ -23,7 +25,7 @@ from mixri_jax.bop import csv_io
 from mixri_jax.bop.score import score_results
 from mixri_jax.datasets.formats import bop
 from mixri_jax.evaluate import detections as detections_lib
-from mixri_jax.evaluate import methods, oracle
+from mixri_jax.evaluate import error_report, methods, oracle
 from mixri_jax.evaluate.failures import Failures
 from mixri_jax.evaluate.network import Network, restore_params
 from mixri_jax.evaluate.onboarding import add_descriptors, onboard
@@ -84,6 +86,8 @@ def format_scores(scores: dict) -> str:
   lines.append(f'detections {scores["num_detections"]} (without a pose: {scores["num_failed"]}, left out: '
                f'{scores.get("num_left_out", 0)}), images {scores["num_images"]}, '
                f'{scores["seconds_per_image"]:.3f} s per image')
+  if scores.get('errors'):
+    lines.append(error_report.format_report(scores['errors']))
   return '\n'.join(lines + [json.dumps(scores)])
 
 
@@ -163,6 +167,23 @@ class BopEvaluator:
     logging.info('%d detections in %d images', sum(map(len, self.by_image.values())), len(self.by_image))
     self._scenes = {}
     self._descriptors_of = None  # the params the bank descriptors were encoded with
+    self._diameters = None
+
+  def diameters(self) -> dict:
+    """{obj_id: diameter, metres} from the dataset's models_info.json (models_eval/, the scorer's, else
+    models/); {} with a warning where neither can be read (the error report then has no % of diameter)."""
+    if self._diameters is None:
+      self._diameters = {}
+      for eval_models in (True, False):
+        path = bop.models_info_path(self.dataset_dir, eval_models)
+        if os.path.exists(path):
+          try:
+            self._diameters = {o: float(info['diameter']) for o, info in bop.read_models_info(path).items()
+                               if 'diameter' in info}
+          except (OSError, ValueError, TypeError) as e:
+            logging.warning('%s: no diameters for the error report (%s)', path, e)
+          break
+    return self._diameters
 
   @property
   def can_evaluate(self) -> bool:
@@ -197,8 +218,9 @@ class BopEvaluator:
     Returns ([(detection, methods.Estimate)] of the evaluated detections, in the file's order, and the
     scorer's dict (AR, AR_MSSD, AR_MSPD, AR_VSD, recalls, ...) with num_detections (all, left out ones
     included), num_failed (evaluated without a pose), num_left_out and left_out (by kind: detection, camera,
-    image, object), num_images, seconds_per_image and onboarding_s_per_object (model, bank from cache or
-    rendered, references, bank descriptors) added).
+    image, object), num_images, seconds_per_image, onboarding_s_per_object (model, bank from cache or
+    rendered, references, bank descriptors), errors (error_report.report of the evaluated detections) and
+    errors_file (their records, error_report.errors_path(output)) added).
     """
     config, c = self.config, self.config.eval
     if output is None:
@@ -230,7 +252,8 @@ class BopEvaluator:
           len(self.all_detections), size=min(c.vis_count, len(self.all_detections)), replace=False)
       drawn = set(picks.tolist())
 
-    rows, results, failed, evaluated, times = [], [], 0, 0, []
+    rows, results, records, failed, evaluated, times = [], [], [], 0, 0, []
+    diameters = self.diameters()
     for (scene_id, im_id), indexed in tqdm(sorted(self.by_image.items()), desc='images',
                                            disable=not self.progress):
       scene = self._scene(scene_id)
@@ -269,6 +292,7 @@ class BopEvaluator:
 
       for index, d, estimate, crop, T_gt in zip(indices, image_detections, estimates, crops, gt_poses):
         results.append((index, d, estimate))
+        records.append(_error_record(index, d, estimate, T_gt, crop, diameters.get(d.obj_id)))
         if estimate.T_m2c is None:
           failed += 1
           logging.info('no pose for object %d in image %d/%d (box %s)', d.obj_id, scene_id, im_id, d.box)
@@ -279,6 +303,9 @@ class BopEvaluator:
           _draw(path, self.objects[d.obj_id], image, K, crop, estimate, T_gt, depth, d, config)
 
     csv_io.write_results(output, csv_io.make_estimates(rows))
+    records.sort(key=lambda r: r['index'])
+    errors_file = error_report.errors_path(output)
+    error_report.write_records(errors_file, records)
     if failed:
       logging.warning('%d of %d evaluated detections got no pose', failed, evaluated)
     if failures.items:
@@ -293,7 +320,8 @@ class BopEvaluator:
                    'num_left_out': failures.num_detections, 'left_out': failures.by_kind(),
                    'num_images': len(self.by_image),
                    'seconds_per_image': float(np.mean(times)) if times else 0.0,
-                   'onboarding_s_per_object': onboarding_s / max(len(self.objects), 1)})
+                   'onboarding_s_per_object': onboarding_s / max(len(self.objects), 1),
+                   'errors': error_report.report(records), 'errors_file': errors_file})
     return [(d, estimate) for _, d, estimate in sorted(results, key=lambda r: r[0])], scores
 
 
@@ -314,6 +342,19 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
   _, scores = evaluator.run(params, output, vis_dir=vis_dir, strict=strict, network=network)
   scores['checkpoint_step'] = step
   return scores
+
+
+def _error_record(index, detection, estimate, T_gt, crop, diameter) -> dict:
+  """One line of OUTPUT.errors.jsonl: the detection, its pose errors against T_gt and its RANSAC inliers."""
+  record = {'index': int(index), 'scene_id': int(detection.scene_id), 'im_id': int(detection.im_id),
+            'obj_id': int(detection.obj_id), 'det_score': float(detection.score), 'score': float(estimate.score),
+            'diameter_mm': None if diameter is None else 1000.0 * diameter}
+  record.update(error_report.detection_errors(estimate.T_m2c, T_gt, diameter))
+  points = None if estimate.references is None else estimate.references.points
+  record['num_points'] = estimate.num_points
+  record.update(error_report.inlier_stats(points, estimate.uv, estimate.inliers, estimate.T_m2c, crop.K_crop,
+                                          crop.M))
+  return record
 
 
 def _estimates(config, network, objects, detections, crops, seeds, gt_poses, depth, noise_rng):

@@ -1,7 +1,8 @@
 """Sweeps: one process evaluates a list of config overrides (`eval.py ... --sweep 'eval.num_refs=4,8,12,24'`),
 sharing what the settings share: the checkpoint's params (read once per model section), the checked detections
 and cameras, the banks, and the compiled network of each model and batch-size set. Each setting writes its own
-CSV, in a folder named after it beside the output; a summary table lists them all.
+CSV (and its .errors.jsonl), in a folder named after it beside the output; a summary table lists them all,
+with the overall error summary (evaluate/error_report.py) of each.
 """
 import csv
 import io
@@ -12,13 +13,16 @@ import time
 import ml_collections
 from absl import logging
 
+from mixri_jax.evaluate import error_report
 from mixri_jax.evaluate.network import restore_params
 from mixri_jax.evaluate.run import BopEvaluator, check_config, needs_network, output_split
 from mixri_jax.files import atomic_write
 from mixri_jax.model import MixRI
 
+# The overall error summary of a setting, beside its AR (num_detections is the scores' own, left out ones included).
+ERROR_FIELDS = tuple(f for f in error_report.SUMMARY_FIELDS if f != 'num_detections')
 SUMMARY_FIELDS = ('setting', 'AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD', 'num_detections', 'num_failed',
-                  'num_left_out', 'seconds_per_image', 'onboarding_s_per_object', 'seconds', 'csv')
+                  'num_left_out', 'seconds_per_image', 'onboarding_s_per_object') + ERROR_FIELDS + ('seconds', 'csv')
 
 
 def _field(config: ml_collections.ConfigDict, key: str):
@@ -125,6 +129,7 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
       row['error'] = str(e).splitlines()[0]
     else:
       row.update({field: scores.get(field) for field in SUMMARY_FIELDS if field in scores})
+      row.update({field: scores['errors']['overall'][field] for field in ERROR_FIELDS})
       row['checkpoint_step'] = step
     row['seconds'] = time.perf_counter() - start
     rows.append(row)
@@ -145,11 +150,16 @@ def format_summary(rows: list[dict]) -> str:
   def number(value, digits=4):
     return '-' if value is None else f'{value:.{digits}f}'
   width = max(len('setting'), *(len(r['setting']) for r in rows))
-  lines = [f'{"setting":{width}s}     AR    VSD   MSSD   MSPD  s/image  seconds']
+  lines = [f'{"setting":{width}s}     AR    VSD   MSSD   MSPD  s/image  seconds   rot deg  <=15deg  '
+           f'xy mm  z mm   xy %   z %  inliers']
   for r in rows:
     if 'AR' not in r:
       lines.append(f'{r["setting"]:{width}s}  failed: {r.get("error")}')
       continue
     lines.append(f'{r["setting"]:{width}s} {number(r["AR"])} {number(r.get("AR_VSD"))} {number(r["AR_MSSD"])} '
-                 f'{number(r["AR_MSPD"])} {number(r["seconds_per_image"], 3):>8s} {r["seconds"]:8.1f}')
+                 f'{number(r["AR_MSPD"])} {number(r["seconds_per_image"], 3):>8s} {r["seconds"]:8.1f} '
+                 f'{number(r.get("rot_deg_median"), 2):>9s} {number(r.get("rot_within_15deg"), 3):>8s} '
+                 f'{number(r.get("xy_mm_median"), 1):>6s} {number(r.get("z_mm_median"), 1):>5s} '
+                 f'{number(r.get("xy_pct_median"), 1):>6s} {number(r.get("z_pct_median"), 1):>5s} '
+                 f'{number(r.get("inliers_median"), 0):>8s}')
   return '\n'.join(lines)
