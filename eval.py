@@ -8,8 +8,12 @@ A detection, image or object whose input is broken is left out of the CSV with a
 the reason, and counted at the end; the exit status is non-zero only when nothing could be evaluated, or with
 --strict. RESULTS.csv must be named METHOD_DATASET-SPLIT.csv (BOP's convention, no '_' in METHOD). The method and the
 references come from the config's eval section ('network' | 'oracle' | 'retrieval'; 'fps' | 'retrieval').
-Prints the AR table and, as its last line, one JSON object with the scores; with --sweep, the summary table
-and, as its last line, a JSON list of one row per setting.
+Beside RESULTS.csv, RESULTS.errors.jsonl holds one line per evaluated detection: its rotation error (degrees,
+no symmetry handling), translation error across the image (xy) and in depth (z), in mm and % of the diameter,
+and its RANSAC inliers and their mean reprojection error (crop pixels; evaluate/error_report.py).
+Prints the AR table, the error summary per object and overall and, as its last line, one JSON object with the
+scores (the error summary under 'errors'); with --sweep, the summary table (with each setting's overall error
+summary) and, as its last line, a JSON list of one row per setting.
 """
 import json
 import sys

@@ -9,5 +9,7 @@
   baseline.py    the retrieval baseline's pose from the matched reference and the box
   oracle.py      ground-truth u0, O0 of a detection (the oracle method, the pictures)
   methods.py     'network' | 'oracle' | 'retrieval' over the crops of one image; PnP and the CSV score
-  run.py         evaluate(): the loop over images, per-image time, the BOP19 CSV and its scores
+  error_report.py rotation, xy and depth errors and RANSAC inliers per detection, summarised per object
+  run.py         evaluate(): the loop over images, per-image time, the BOP19 CSV, its scores and errors
+  sweep.py       several config settings in one process, one summary table
 """
