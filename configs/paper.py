@@ -53,6 +53,8 @@ def get_config(arg=None):
   c.data.min_visib_fract = 0.1
   c.data.augment = True                   # GigaPose query augmentations (supp. A.8)
   c.data.augment_p = 0.8
+  c.data.augment_ranges = 'gigapose'      # 'gigapose' | 'mild': the factor ranges (datasets/input/augment.py)
+  c.data.sensor_augment = False           # defocus, motion blur, read noise, JPEG on the query crop
   c.data.prefetch = 2
   c.data.max_bad_samples = 100
   c.data.num_workers = 1                  # loader worker processes (grain; 0 = in-process); synthetic generation
@@ -67,6 +69,17 @@ def get_config(arg=None):
   c.data.synthetic_objects_per_image = (3, 6)
   c.data.synthetic_texture_size = 256     # pixels of each of the six texture tiles of an object
   c.data.synthetic_images_per_shard = 100
+  # Closer to photographs (datasets/engine/scenes.py; all off here):
+  c.data.synthetic_ground = 0.0           # chance of a ground plane under the objects
+  c.data.synthetic_shadows = False        # shadow rays: objects shadow themselves, each other and the planes
+  c.data.synthetic_specular = 0.0         # the random light's specular intensity is uniform in [0, this]
+  c.data.synthetic_scan_textures = False  # background, ground, distractors textured with the scans' textures
+  # Real meshes mixed into the embedded scenes ('' = generated objects only). A folder of obj/ply/glb files
+  # (or one sub-folder per object); with an objects.json ([{"name", "split"}]) only its "train" objects:
+  c.data.scan_dir = ''
+  c.data.scan_units = 'm'                 # 'm' | 'mm', the unit of the mesh files
+  c.data.scan_fraction = 0.5              # chance that a scene object is a scan rather than a generated one
+  c.data.scan_val_objects = 6             # the last N scans (in name order) validate instead of training
   # Embedded novel-object BOP test set (embedded.ensure_bop_test_set; ids never used for training):
   c.data.synthetic_test_objects = 10
   c.data.synthetic_test_images = 50

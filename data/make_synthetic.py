@@ -6,9 +6,14 @@
       python data/make_synthetic.py --kind bop --out data/my_bop --num_objects 10 --num_images 50
 
 Objects of each kind (and split) come from disjoint id ranges and seeds: a test object is never a training
-object. --meshes DIR uses your meshes (obj, ply or glb in metres; one file per object directly in DIR, or one
-sub-folder per object) instead of generated ones.
+object. --meshes DIR uses your meshes (obj, ply or glb, in --mesh_units; one file per object directly in DIR,
+or one sub-folder per object) instead of generated ones; with --mesh_split only the objects DIR/objects.json
+assigns to that split ([{"name": sub-folder or file stem, "split": ...}]), e.g. a BOP test set of held-out scans:
+      python data/make_synthetic.py --kind bop --out data/scans_bop --meshes SCANS --mesh_split test \
+        --num_images 50 --height 240 --width 320 --box_noise 0.03 --false_positives 0.3
 """
+import sys
+
 from absl import app, flags
 
 from mixri_jax.datasets.engine import bop_synthetic, scenes, synthetic
@@ -19,6 +24,8 @@ _NUM_OBJECTS = flags.DEFINE_integer('num_objects', 20, 'Generated objects (ignor
 _NUM_IMAGES = flags.DEFINE_integer('num_images', 100, 'Rendered images.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Seed of objects and scenes.')
 _MESHES = flags.DEFINE_string('meshes', None, 'Folder of your meshes (metres) to use instead of generated objects.')
+_MESH_UNITS = flags.DEFINE_enum('mesh_units', 'm', ['m', 'mm'], 'Unit of the --meshes files.')
+_MESH_SPLIT = flags.DEFINE_string('mesh_split', None, 'Only the --meshes objects that objects.json puts in this split.')
 _SPLIT = flags.DEFINE_enum('split', 'train', ['train', 'val'], '--kind train: object id range (train or held-out val).')
 _HEIGHT = flags.DEFINE_integer('height', 480, 'Image height.')
 _WIDTH = flags.DEFINE_integer('width', 640, 'Image width.')
@@ -35,7 +42,10 @@ def main(argv):
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   split = _SPLIT.value if _KIND.value == 'train' else 'test'
   if _MESHES.value:
-    meshes = synthetic.user_meshes(_MESHES.value, split)
+    try:
+      meshes = synthetic.user_meshes(_MESHES.value, split, _MESH_UNITS.value, _MESH_SPLIT.value)
+    except (FileNotFoundError, ValueError) as error:
+      sys.exit(f'make_synthetic.py: {error}')
   else:
     meshes = synthetic.generated_meshes(_SEED.value, synthetic.object_ids(split, _NUM_OBJECTS.value),
                                         _TEXTURE_SIZE.value, progress=True)

@@ -10,11 +10,19 @@ from mixri_jax.config import load_config
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+ARGUMENTS = {'configs/cpu_mix.py': 'a/folder/of/meshes'}  # configs that need their ':ARG'
+
+
 @pytest.mark.parametrize('path', sorted(p for p in glob.glob('configs/*.py') if not p.endswith('__init__.py')))
 def test_every_config_loads_locked(path):
-  config = load_config(path)
+  config = load_config(f'{path}:{ARGUMENTS[path]}' if path in ARGUMENTS else path)
   with pytest.raises((AttributeError, KeyError)):  # a misspelt field must fail, not be added silently
     config.modell = 1
+
+
+def test_a_config_that_needs_a_folder_says_so():
+  with pytest.raises(ValueError, match='configs/cpu_mix.py:FOLDER'):
+    load_config('configs/cpu_mix.py')
 
 
 def test_override_and_misspelt_override():

@@ -134,6 +134,60 @@ def test_lambert_follows_light():
   assert np.linalg.norm(light.direction) == pytest.approx(1.0) and light.direction[2] < 0
 
 
+def _quad(half, z=0.0):
+  return _flat(trimesh.Trimesh([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]],
+                               [[0, 1, 2], [0, 2, 3]]))
+
+
+def test_specular_highlight_is_blinn_phong():
+  # A plane facing the camera under the headlight: at the centre pixel n = v = l, so n . h = 1 and the
+  # highlight adds 255 * specular; at pixel u the view ray is (x, 0, 1), so n . h = cos(angle(v, l) / 2).
+  light = Light(ambient=0.2, diffuse=0.4, specular=0.3, shininess=10.0)
+  T = rotations.make_pose(np.eye(3), np.array([0, 0, 1.0]))
+  size, focal = 33, 16.0
+  render = render_scene([_quad(2.0)], T[None], _camera(size, focal), size, size, light=light)
+  albedo = np.array([200, 100, 50])
+  np.testing.assert_allclose(render.rgb[16, 16], np.clip(albedo * 0.6 + 255 * 0.3, 0, 255), atol=1)
+  x = (26 - 16) / focal
+  highlight = np.cos(np.arctan(x) / 2) ** 10.0
+  np.testing.assert_allclose(render.rgb[16, 26], np.clip(albedo * 0.6 + 255 * 0.3 * highlight, 0, 255), atol=1)
+  off = render_scene([_quad(2.0)], T[None], _camera(size, focal), size, size, light=Light(ambient=0.2, diffuse=0.4))
+  np.testing.assert_array_equal(off.rgb[16, 16], np.round(albedo * 0.6))
+
+
+@pytest.mark.parametrize('backend', ['embree', 'reference'])
+def test_shadow_of_an_occluder_falls_where_the_light_ray_says(backend):
+  # A receiver plane at z = 1 and a 0.2 m occluder at z = 0.5; light towards (0.6, 0, -0.8). A receiver point
+  # p is in shadow where p + s l meets the occluder: s = 0.5 / 0.8, so p_x + 0.375 in [-0.1, 0.1].
+  light = Light(direction=(0.6, 0.0, -0.8), ambient=0.3, diffuse=0.5)
+  meshes = [_quad(3.0, z=0.5), _quad(0.1)]  # the receiver sits at z = 0.5 of its frame
+  poses = np.stack([rotations.make_pose(np.eye(3), np.array([0, 0, 0.5])),
+                    rotations.make_pose(np.eye(3), np.array([0, 0, 0.5]))])
+  size, focal = 64, 20.0
+  K = _camera(size, focal)
+  render = render_scene(meshes, poses, K, size, size, light=light, backend=backend, shadows=True)
+  plain = render_scene(meshes, poses, K, size, size, light=light, backend=backend)
+  albedo = np.array([200, 100, 50])
+  lit, dark = np.round(albedo * (0.3 + 0.5 * 0.8)), np.round(albedo * 0.3)
+  row = 31  # y of the pixel centre row: (31 - 31.5) / 20 = -0.025 m at z = 1, inside the occluder's y span
+  u_shadow = int(round(31.5 + focal * -0.375))  # the middle of the shadow, x = -0.375 m
+  u_lit = int(round(31.5 + focal * 0.6))
+  assert render.instance[row, u_shadow] == 0 and render.instance[row, u_lit] == 0
+  np.testing.assert_array_equal(render.rgb[row, u_shadow], dark)
+  np.testing.assert_array_equal(render.rgb[row, u_lit], lit)
+  np.testing.assert_array_equal(plain.rgb[row, u_shadow], lit)
+  # The occluder is lit (nothing between it and the light), and shadows change nothing else on it.
+  np.testing.assert_array_equal(render.rgb[render.instance == 1], plain.rgb[render.instance == 1])
+  # The shadowed receiver pixels are exactly those whose light ray meets the occluder (up to the pixel edge).
+  rays = camera.pixel_rays(camera.pixel_centres(size, size), K)
+  x_at_occluder = rays[..., 0] + 0.375
+  y = rays[..., 1]
+  expected = (np.abs(x_at_occluder) < 0.1) & (np.abs(y) < 0.1) & (render.instance == 0)
+  edge = (np.abs(np.abs(x_at_occluder) - 0.1) < 0.03) | (np.abs(np.abs(y) - 0.1) < 0.03)
+  shadowed = (render.rgb == dark).all(axis=-1) & (render.instance == 0)
+  np.testing.assert_array_equal(shadowed[~edge], expected[~edge])
+
+
 def test_mesh_save_load_round_trip(tmp_path):
   texture = np.random.default_rng(0).integers(0, 255, (16, 16, 3)).astype(np.uint8)
   quad = _textured_quad(texture)

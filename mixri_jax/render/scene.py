@@ -14,7 +14,7 @@ from mixri_jax.geometry.camera import pixel_centres, pixel_rays, project
 from mixri_jax.geometry.rotations import transform_points
 from mixri_jax.mesh import Mesh
 from mixri_jax.render.raycast import BACKENDS
-from mixri_jax.render.shading import Light, albedo, face_attributes, lambert
+from mixri_jax.render.shading import Light, albedo, face_attributes, shade
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,14 +51,36 @@ def _pixel_window(mesh: Mesh, T_m2c: np.ndarray, K: np.ndarray, height: int, wid
   return slice(int(r0), int(r1)), slice(int(c0), int(c1))
 
 
+SHADOW_OFFSET = 5e-4  # metres along the normal that a shadow ray starts off its surface (no self-hit "acne")
+
+
+def in_shadow(meshes, poses, points: np.ndarray, normals: np.ndarray, light: Light,
+              backend: str = 'embree') -> np.ndarray:
+  """Which camera-frame points [N, 3] (metres, with unit normals [N, 3] facing the camera) the meshes under
+  their poses ([M, 4, 4] T_m2c) hide from the directional light: one shadow ray per point towards the light,
+  started SHADOW_OFFSET off the surface. Returns [N] bool."""
+  cast = BACKENDS[backend]
+  direction = np.asarray(light.direction, dtype=np.float64)
+  direction /= np.linalg.norm(direction)
+  origins = (np.asarray(points, np.float64) + SHADOW_OFFSET * np.asarray(normals, np.float64))
+  blocked = np.zeros(len(origins), bool)
+  for mesh, T_m2c in zip(meshes, np.asarray(poses, np.float64).reshape(-1, 4, 4)):
+    R, t = T_m2c[:3, :3], T_m2c[:3, 3]
+    # In the object's frame: x_o = R^T (x_c - t) (row vectors: (x - t) @ R), direction R^T l.
+    hit_t, _, _ = cast(mesh, (origins - t) @ R, np.tile(direction @ R, (len(origins), 1)))
+    blocked |= np.isfinite(hit_t)
+  return blocked
+
+
 def render_scene(meshes, poses, K, height: int, width: int, light: Light | None = None,
-                 backend: str = 'embree', background: np.ndarray | None = None) -> Render:
+                 backend: str = 'embree', background: np.ndarray | None = None, shadows: bool = False) -> Render:
   """Renders meshes under their poses with one pinhole camera.
 
   meshes: sequence of M `Mesh` (the same object may appear twice); poses: [M, 4, 4] T_m2c (metres);
   K: [3, 3] pixels; light: `Light` (default: headlight, half ambient); backend: 'embree' (float32, fast) or
   'reference' (brute force in float64, slow: for tests); background: [H, W, 3] uint8 behind the objects
-  (default black).
+  (default black); shadows: cast a shadow ray from every visible point, so that objects shadow each other and
+  themselves (points in shadow get the ambient light alone).
   Returns `Render`. Faces are shaded flat (face normals turned towards the camera, so open meshes render from
   both sides).
   """
@@ -104,7 +126,12 @@ def render_scene(meshes, poses, K, height: int, width: int, light: Light | None 
     # Turn each normal towards the camera: n . ray must be negative.
     flip = np.einsum('ij,ij->i', normals, np.take(rays, pixels, axis=0)) > 0
     normals[flip] *= -1
-    rgb[pixels] = lambert(albedo(mesh, faces, b1[pixels], b2[pixels]), normals, light)
+    view = -np.take(rays, pixels, axis=0)
+    lit = None
+    if shadows:
+      points = -view * depth[pixels, None]
+      lit = ~in_shadow(meshes, poses, points, normals, light, backend)
+    rgb[pixels] = shade(albedo(mesh, faces, b1[pixels], b2[pixels]), normals, light, view, lit)
   depth[instance < 0] = 0
   depth = depth.astype(np.float32)
   return Render(rgb=rgb.reshape(height, width, 3), depth=depth.reshape(height, width),

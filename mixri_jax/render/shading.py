@@ -1,4 +1,5 @@
-"""Surface colour at ray hits (UV texture, vertex or face colours) and Lambert + ambient lighting (docs/PROTOCOL.md)."""
+"""Surface colour at ray hits (UV texture, vertex or face colours) and ambient + Lambert + Blinn-Phong specular
+lighting (docs/PROTOCOL.md)."""
 import dataclasses
 import weakref
 
@@ -10,24 +11,34 @@ from mixri_jax.mesh import Mesh
 
 @dataclasses.dataclass(frozen=True)
 class Light:
-  """A directional light plus ambient light; colour = albedo * (ambient + diffuse * max(0, n . direction)).
+  """A directional light plus ambient light; colour = albedo * (ambient + diffuse * max(0, n . l)) + 255 *
+  specular * max(0, n . h) ** shininess, with h the half-vector of l and the view direction (Blinn-Phong; the
+  highlight is white and only where n . l > 0). A point in shadow gets the ambient term alone.
 
-  direction: [3] unit vector in the CAMERA frame, from the surface towards the light; the default (0, 0, -1)
-  points back at the camera (a headlight), so every visible face is lit. ambient, diffuse: intensities
-  (1.0 = the albedo unchanged); ambient=1, diffuse=0 renders the raw texture.
+  direction: [3] unit vector l in the CAMERA frame, from the surface towards the light; the default (0, 0, -1)
+  points back at the camera (a headlight), so every visible face is lit. ambient, diffuse, specular:
+  intensities (1.0 = the albedo unchanged); ambient=1, diffuse=0 renders the raw texture.
   """
   direction: tuple = (0.0, 0.0, -1.0)
   ambient: float = 0.5
   diffuse: float = 0.5
+  specular: float = 0.0
+  shininess: float = 32.0
 
   @classmethod
-  def random(cls, rng: np.random.Generator, ambient=(0.2, 0.6), diffuse=(0.4, 0.9), max_angle_deg=80.0) -> 'Light':
-    """A light for training data: direction within `max_angle_deg` of the headlight, intensities uniform."""
+  def random(cls, rng: np.random.Generator, ambient=(0.2, 0.6), diffuse=(0.4, 0.9), max_angle_deg=80.0,
+             specular=(0.0, 0.0), shininess=(8.0, 64.0)) -> 'Light':
+    """A light for training data: direction within `max_angle_deg` of the headlight, intensities uniform.
+    The specular term is drawn only when its range is not (0, 0), so lights without it stay the same stream."""
     angle = np.deg2rad(rng.uniform(0.0, max_angle_deg))
     azimuth = rng.uniform(0.0, 2 * np.pi)
     direction = (np.sin(angle) * np.cos(azimuth), np.sin(angle) * np.sin(azimuth), -np.cos(angle))
-    return cls(direction=tuple(float(v) for v in direction), ambient=float(rng.uniform(*ambient)),
-               diffuse=float(rng.uniform(*diffuse)))
+    light = dict(direction=tuple(float(v) for v in direction), ambient=float(rng.uniform(*ambient)),
+                 diffuse=float(rng.uniform(*diffuse)))
+    if max(specular) > 0:
+      light.update(specular=float(rng.uniform(*specular)),
+                   shininess=float(np.exp(rng.uniform(*np.log(shininess)))))
+    return cls(**light)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,12 +109,23 @@ def albedo(mesh: Mesh, face: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.n
   return sampled.reshape(-1, 3)[:count].astype(np.float32)
 
 
-def lambert(albedo_rgb: np.ndarray, normals: np.ndarray, light: Light) -> np.ndarray:
-  """Lambert + ambient: albedo [N, 3] (0-255), unit normals [N, 3] in the camera frame facing the camera.
+def shade(albedo_rgb: np.ndarray, normals: np.ndarray, light: Light, view: np.ndarray | None = None,
+          lit: np.ndarray | None = None) -> np.ndarray:
+  """Ambient + Lambert (+ specular) shading: albedo [N, 3] (0-255), unit normals [N, 3] in the camera frame
+  facing the camera; view: [N, 3] directions from the surface towards the camera (needed for the specular term);
+  lit: [N] bool, False where the light is blocked (shadow: ambient only; default all lit).
 
   Returns rgb [N, 3] uint8.
   """
   direction = np.asarray(light.direction, dtype=np.float32)
-  cosine = np.maximum(normals @ (direction / np.linalg.norm(direction)), 0.0)
-  intensity = light.ambient + light.diffuse * cosine
-  return np.clip(albedo_rgb * intensity[:, None] + 0.5, 0, 255).astype(np.uint8)
+  direction = direction / np.linalg.norm(direction)
+  cosine = np.maximum(normals @ direction, 0.0)
+  if lit is not None:
+    cosine = np.where(lit, cosine, 0.0)
+  colour = albedo_rgb * (light.ambient + light.diffuse * cosine)[:, None]
+  if light.specular > 0 and view is not None:
+    half = view / np.linalg.norm(view, axis=1, keepdims=True) + direction
+    half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
+    highlight = np.maximum(np.einsum('ij,ij->i', normals, half), 0.0) ** light.shininess
+    colour = colour + (255.0 * light.specular * np.where(cosine > 0, highlight, 0.0))[:, None]
+  return np.clip(colour + 0.5, 0, 255).astype(np.uint8)

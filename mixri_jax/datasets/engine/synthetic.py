@@ -6,6 +6,7 @@ TEST_START. Images are pure functions of (seed, first id of the split, image ind
 resumable shard by shard.
 """
 import concurrent.futures
+import json
 import multiprocessing
 import os
 
@@ -19,6 +20,9 @@ from mixri_jax.datasets.engine import objects, scenes
 TRAIN_START, VAL_START, TEST_START = 1, 100_001, 200_001
 SPLIT_START = {'train': TRAIN_START, 'val': VAL_START, 'test': TEST_START}
 MESH_EXTENSIONS = ('.obj', '.ply', '.glb')
+USER_ID_OFFSET = 50_000  # user meshes mixed with generated objects take ids from the middle of a split's range
+UNITS = {'m': 1.0, 'mm': 0.001}
+SPLITS_FILE = 'objects.json'  # optional in a mesh folder: [{"name": FOLDER OR FILE STEM, "split": NAME}, ...]
 
 
 def object_ids(split, count):
@@ -35,9 +39,12 @@ def generated_meshes(seed, ids, texture_size=256, progress=False):
           for obj_id in tqdm.tqdm(ids, desc='objects', disable=not progress, leave=False)}
 
 
-def user_mesh_paths(folder):
+def user_mesh_paths(folder, split=None):
   """The mesh files of a user folder, sorted: one obj/ply/glb per object directly in `folder`, or one
-  sub-folder per object holding one such file at any depth (with its OBJ's material and textures)."""
+  sub-folder per object holding one such file at any depth (with its OBJ's material and textures).
+
+  split: keep only the objects that FOLDER/objects.json assigns to this split (None: all of them).
+  """
   if not os.path.isdir(folder):
     raise FileNotFoundError(f'{folder}: no such mesh folder')
   paths = []
@@ -54,13 +61,53 @@ def user_mesh_paths(folder):
       paths.append(inside[0])
   if not paths:
     raise ValueError(f'{folder}: no .obj/.ply/.glb meshes')
+  if split is not None:
+    paths = [p for p in paths if _object_name(folder, p) in _split_names(folder, split)]
+    if not paths:
+      raise ValueError(f'{os.path.join(folder, SPLITS_FILE)}: no objects of split {split!r}')
   return paths
 
 
-def user_meshes(folder, split):
-  """{obj_id: Mesh} of a user folder (meshes in metres), ids from the split's range in file order."""
-  paths = user_mesh_paths(folder)
-  return dict(zip(object_ids(split, len(paths)), (mesh_lib.load_mesh(p) for p in paths)))
+def _object_name(folder, path):
+  """An object's name in objects.json: its sub-folder, or the file's stem for a file directly in `folder`."""
+  relative = os.path.relpath(path, folder).split(os.sep)
+  return relative[0] if len(relative) > 1 else os.path.splitext(relative[0])[0]
+
+
+def _split_names(folder, split):
+  """The object names FOLDER/objects.json assigns to `split`."""
+  path = os.path.join(folder, SPLITS_FILE)
+  try:
+    with open(path) as f:
+      rows = json.load(f)
+    return {row['name'] for row in rows if row['split'] == split}
+  except FileNotFoundError:
+    raise FileNotFoundError(f'{path}: no such file (it assigns the objects to splits)') from None
+  except (ValueError, KeyError, TypeError) as error:
+    raise ValueError(f'{path}: expected a list of {{"name": ..., "split": ...}} ({type(error).__name__}: '
+                     f'{error})') from None
+
+
+def user_meshes(folder, split, units='m', folder_split=None, first_id=None):
+  """{obj_id: Mesh} of a user folder, ids from `first_id` (default: the start of the split's id range) in file
+  order. units: 'm' or 'mm', the unit of the files; folder_split: only the objects objects.json puts there."""
+  if units not in UNITS:
+    raise ValueError(f'{folder}: mesh units must be one of {sorted(UNITS)}, not {units!r}')
+  paths = user_mesh_paths(folder, folder_split)
+  first = SPLIT_START[split] if first_id is None else first_id
+  return {first + i: mesh_lib.load_mesh(p, UNITS[units]) for i, p in enumerate(paths)}
+
+
+def object_weights(meshes, user_ids, user_fraction):
+  """{obj_id: weight} so that a scene object is a user mesh (ids in `user_ids`) with chance `user_fraction`
+  and a generated one otherwise, uniform within each group."""
+  if not 0 <= user_fraction <= 1:
+    raise ValueError(f'the fraction of user meshes in scenes must be in [0, 1], not {user_fraction}')
+  user = [i for i in meshes if i in user_ids]
+  generated = [i for i in meshes if i not in user_ids]
+  if not user or not generated:
+    return None
+  return {i: (user_fraction / len(user) if i in user_ids else (1 - user_fraction) / len(generated)) for i in meshes}
 
 
 def image_rng(seed, split, index):

@@ -1,34 +1,83 @@
-"""GigaPose's query augmentations (supp. A.8; docs/PROTOCOL.md, "Training"): with probability p the whole chain, each step with its own
-probability: Gaussian blur (p 0.4, radius 1-3), sharpness (p 0.3, factor 0-50), contrast (p 0.3, 0.2-50),
-brightness (p 0.5, 0.1-6), colour (p 0.3, 0-20). Pure in its `rng`.
+"""Query augmentations, pure in their `rng`.
+
+GigaPose's (supp. A.8; docs/PROTOCOL.md, "Training"): with probability p the whole chain, each step with its
+own probability: Gaussian blur (p 0.4, radius 1-3), sharpness (p 0.3, factor 0-50), contrast (p 0.3, 0.2-50),
+brightness (p 0.5, 0.1-6), colour (p 0.3, 0-20). RANGES['mild'] keeps the steps and probabilities with factors
+that leave a crop recognisable (GigaPose's contrast of 50 saturates it).
+
+A camera's (`sensor`): defocus, motion blur, read noise and JPEG compression, each with its own probability.
 """
+import cv2
 import numpy as np
 from PIL import Image, ImageEnhance, ImageFilter
 
-# (probability, PIL enhancer, factor range), in GigaPose's order after the blur.
-_ENHANCERS = ((0.3, ImageEnhance.Sharpness, (0.0, 50.0)), (0.3, ImageEnhance.Contrast, (0.2, 50.0)),
-              (0.5, ImageEnhance.Brightness, (0.1, 6.0)), (0.3, ImageEnhance.Color, (0.0, 20.0)))
-BLUR_P, BLUR_RADIUS = 0.4, (1.0, 3.0)
+# (probability, PIL enhancer, factor range), in GigaPose's order after the blur; then the blur's.
+_ENHANCERS = (ImageEnhance.Sharpness, ImageEnhance.Contrast, ImageEnhance.Brightness, ImageEnhance.Color)
+_PROBABILITIES = (0.3, 0.3, 0.5, 0.3)
+BLUR_P = 0.4
+RANGES = {  # name: ((factor range of each enhancer), blur radius range)
+    'gigapose': (((0.0, 50.0), (0.2, 50.0), (0.1, 6.0), (0.0, 20.0)), (1.0, 3.0)),
+    'mild': (((0.0, 3.0), (0.6, 1.6), (0.6, 1.5), (0.4, 1.6)), (0.5, 1.5)),
+}
 
 
-def augment_query(image, rng, p=0.8, keep_background=True):
-  """image: [H, W, 3] uint8 query crop; rng: numpy Generator; p: probability of applying the chain.
+def augment_query(image, rng, p=0.8, keep_background=True, ranges='gigapose'):
+  """image: [H, W, 3] uint8 query crop; rng: numpy Generator; p: probability of applying the chain;
+  ranges: a key of RANGES.
 
   keep_background: pixels that are exactly 0 (the masked background of the query crop) stay 0, since a test-time crop
   has a black background whatever the lighting; contrast and blur would otherwise paint it grey.
   Returns [H, W, 3] uint8 (the input itself when the chain is skipped).
   """
+  factors, blur_radius = RANGES[ranges]
   draws = rng.uniform(size=3 + 2 * len(_ENHANCERS))  # a fixed number of draws per call
   if draws[0] >= p:
     return image
   picture = Image.fromarray(image)
   if draws[1] < BLUR_P:
-    radius = BLUR_RADIUS[0] + draws[2] * (BLUR_RADIUS[1] - BLUR_RADIUS[0])
+    radius = blur_radius[0] + draws[2] * (blur_radius[1] - blur_radius[0])
     picture = picture.filter(ImageFilter.GaussianBlur(float(radius)))
-  for k, (probability, enhancer, (low, high)) in enumerate(_ENHANCERS):
+  for k, (probability, enhancer, (low, high)) in enumerate(zip(_PROBABILITIES, _ENHANCERS, factors)):
     if draws[3 + 2 * k] < probability:
       picture = enhancer(picture).enhance(float(low + draws[4 + 2 * k] * (high - low)))
-  out = np.asarray(picture, np.uint8)
-  if keep_background:
-    out = np.where((image == 0).all(axis=-1, keepdims=True), 0, out).astype(np.uint8)
-  return out
+  return _keep_background(image, np.asarray(picture, np.uint8), keep_background)
+
+
+def _keep_background(image, out, keep):
+  """`out` with the pixels that are exactly 0 in `image` (the masked background) set back to 0 when `keep`."""
+  if not keep:
+    return out
+  return np.where((image == 0).all(axis=-1, keepdims=True), 0, out).astype(np.uint8)
+
+
+# Probability and range of each camera effect: defocus (Gaussian sigma, px), motion blur (length, px), read
+# noise (sigma, grey levels), JPEG (quality).
+SENSOR = {'defocus': (0.3, (0.4, 1.2)), 'motion': (0.2, (3, 7)), 'noise': (0.5, (1.0, 6.0)),
+          'jpeg': (0.5, (40, 95))}
+
+
+def sensor(image, rng, keep_background=True):
+  """A camera's degradations of a query crop [H, W, 3] uint8, each with its probability in SENSOR, in the
+  order light meets them: defocus, motion blur, read noise, JPEG. A fixed number of draws per call.
+  Returns [H, W, 3] uint8."""
+  draws = rng.uniform(size=2 * len(SENSOR) + 1)
+  noise = rng.standard_normal(image.shape).astype(np.float32)
+  out = image.astype(np.float32)
+  (p_defocus, sigma), (p_motion, length), (p_noise, noise_sigma), (p_jpeg, quality) = SENSOR.values()
+  if draws[0] < p_defocus:
+    out = cv2.GaussianBlur(out, (0, 0), sigma[0] + draws[1] * (sigma[1] - sigma[0]))
+  if draws[2] < p_motion:
+    size = int(round(length[0] + draws[3] * (length[1] - length[0])))
+    kernel = np.zeros((size, size), np.float32)
+    kernel[size // 2] = 1.0 / size
+    rotation = cv2.getRotationMatrix2D(((size - 1) / 2, (size - 1) / 2), 180 * draws[8], 1.0)
+    kernel = cv2.warpAffine(kernel, rotation, (size, size))
+    out = cv2.filter2D(out, -1, kernel / max(kernel.sum(), 1e-6))
+  if draws[4] < p_noise:
+    out = out + noise * (noise_sigma[0] + draws[5] * (noise_sigma[1] - noise_sigma[0]))
+  out = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+  if draws[6] < p_jpeg:
+    level = int(quality[0] + draws[7] * (quality[1] - quality[0]))
+    _, encoded = cv2.imencode('.jpg', out, [cv2.IMWRITE_JPEG_QUALITY, level])
+    out = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED)
+  return _keep_background(image, out, keep_background)

@@ -152,17 +152,22 @@ class Decode(grain.transforms.Map):
 
 
 class Augment(grain.transforms.RandomMap):
-  """The query augmentation of one decoded sample (augment.py), from the generator grain seeds for its
-  position."""
+  """The query augmentations of one decoded sample (augment.py), from the generator grain seeds for its
+  position: GigaPose's chain (when `p` > 0) with `ranges`, then the camera's (when `sensor`)."""
 
-  def __init__(self, p, keep_background):
-    self._p, self._keep_background = p, keep_background
+  def __init__(self, p, keep_background, ranges='gigapose', sensor=False):
+    if ranges not in augment.RANGES:
+      raise ValueError(f'config.data.augment_ranges must be one of {sorted(augment.RANGES)}, not {ranges!r}')
+    self._p, self._keep_background, self._ranges, self._sensor = p, keep_background, ranges, sensor
 
   def random_map(self, element, rng):
     if element['sample'] is None:
       return element
     sample = dict(element['sample'])
-    sample['query'] = augment.augment_query(sample['query'], rng, self._p, self._keep_background)
+    if self._p > 0:
+      sample['query'] = augment.augment_query(sample['query'], rng, self._p, self._keep_background, self._ranges)
+    if self._sensor:
+      sample['query'] = augment.sensor(sample['query'], rng, self._keep_background)
     return {**element, 'sample': sample}
 
 
@@ -316,8 +321,10 @@ class Loader:
                                           shuffle=True, seed=int(config.seed))
     stream = grain.MapDataset.range(_ENDLESS).map(
         Decode(ShardSource(index), sampler, dataset_dir, int(config.data.max_bad_samples)))
-    if split == 'train' and config.data.augment:
-      stream = stream.random_map(Augment(config.data.augment_p, config.data.mask_background), seed=int(config.seed))
+    if split == 'train' and (config.data.augment or config.data.sensor_augment):
+      augmentation = Augment(config.data.augment_p if config.data.augment else 0.0, config.data.mask_background,
+                             config.data.augment_ranges, config.data.sensor_augment)
+      stream = stream.random_map(augmentation, seed=int(config.seed))
     shard = self._shard_options()
     local = stream[shard.shard_index::shard.shard_count]
     self._batches = local.batch(self.local_batch, batch_fn=Collate())
