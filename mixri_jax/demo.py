@@ -73,13 +73,19 @@ def format_table(rows: list, num_refs: int, source: str, out: str) -> str:
   return '\n'.join(lines + [f'\nCSVs and pictures: {out}'])
 
 
+def _shown(path: str) -> str:
+  """`path` relative to the working directory where it lies below it, else absolute."""
+  relative = os.path.relpath(path)
+  return os.path.abspath(path) if relative.startswith('..') else relative
+
+
 def _shipped_source(path: str) -> str:
   info = pretrained.info_path(path)
   if not os.path.exists(info):
-    return os.path.relpath(path)
+    return _shown(path)
   with open(info) as f:
     record = json.load(f)
-  return f'{os.path.relpath(path)} (step {record.get("step")}, commit {record.get("commit")})'
+  return f'{_shown(path)} (step {record.get("step")}, commit {record.get("commit")})'
 
 
 def run(config: ml_collections.ConfigDict, config_file: str, overrides: dict, train: bool = False,
@@ -94,7 +100,7 @@ def run(config: ml_collections.ConfigDict, config_file: str, overrides: dict, tr
   params_path = params_path or os.path.join(pretrained.DIRECTORY, f'{name}.msgpack')
   train = train or 'train_minutes' in overrides
   if not train and not os.path.exists(params_path):
-    print(f'no shipped parameters found at {os.path.relpath(params_path)}: training {config_file} in {workdir} '
+    print(f'no shipped parameters found at {_shown(params_path)}: training {config_file} in {workdir} '
           'instead', flush=True)
     train = True
   dataset_dir, detections = embedded.ensure_bop_test_set(config, progress)
