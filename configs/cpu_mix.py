@@ -28,7 +28,7 @@ def get_config(arg=None):
   c.data.augment_ranges = 'mild'
   c.data.augment_p = 0.5
   c.data.sensor_augment = True
-  c.total_steps = 7200
+  c.total_steps = 9600
   c.keep_checkpoints = 40
   c.eval_every = 400
   return c
