@@ -137,6 +137,9 @@ def get_config(arg=None):
   c.eval.min_points = 6
   c.eval.score = 'det_x_inliers'          # 'det_x_inliers' | 'det'
   c.eval.batch_sizes = (1, 4, 16)         # detections are padded to one of these: nothing recompiles
+  c.eval.batch_across_images = True       # detections of consecutive images share batches (False: per image)
+  c.eval.devices = 0                      # local devices the batches are split over; 0 = all
+  c.eval.pnp_threads = 0                  # host threads solving PnP while the devices compute; 0 = one per core
   c.eval.cache_reference_features = False # True: encode each object's references once and keep them (memory
                                           # for time); False: every detection encodes them again, as the paper
   c.eval.references = 'fps'               # 'fps' (MixRI) | 'retrieval' (MixRI+, 4 refs)

@@ -108,3 +108,17 @@ def test_eval_py_names_a_missing_step_in_one_line(tmp_path, tmp_path_factory, mo
   assert result.returncode != 0, result.stderr
   last = result.stderr.strip().splitlines()[-1]
   assert last.startswith('eval.py: ') and 'no checkpoint of step 9 (steps there: [3])' in last
+
+
+def test_a_step_sweep_evaluates_each_checkpoint_in_one_process(model, config, tmp_path, tmp_path_factory):
+  from mixri_jax.evaluate import sweep as sweep_lib  # pylint: disable=import-outside-toplevel
+  dataset = small_bop_dataset(tmp_path_factory)
+  workdir = _workdir(tmp_path / 'run', model, config)
+  settings = sweep_lib.parse_sweeps(config, ['step=3,7'])
+  assert settings == [{'step': 3}, {'step': 7}]
+  rows = sweep_lib.sweep(load_config('configs/tiny.py', {'eval.batch_sizes': (4,)}), workdir, dataset,
+                         os.path.join(dataset, 'detections_cnos.json'), str(tmp_path / 'out' / 'mixri_synth-test.csv'),
+                         settings, progress=False)
+  assert [row['checkpoint_step'] for row in rows] == [3, 7] and all('AR' in row for row in rows)
+  with pytest.raises(ValueError, match='not of type int'):
+    sweep_lib.parse_sweeps(config, ['step=last'])

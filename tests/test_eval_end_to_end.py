@@ -112,9 +112,12 @@ class _Recorder:
   def __init__(self, predict, calls):
     self.predict, self.calls, self.prepare = predict, calls, predict.prepare
 
-  def __call__(self, query, refs, ref_uv, ref_occ):
+  def submit(self, query, refs, ref_uv, ref_occ):
     self.calls.append(refs)
-    return self.predict(query, refs, ref_uv, ref_occ)
+    return self.predict.submit(query, refs, ref_uv, ref_occ)
+
+  def __call__(self, query, refs, ref_uv, ref_occ):
+    return self.submit(query, refs, ref_uv, ref_occ)()
 
 
 def test_retrieval_baseline_poses_every_detection(dataset, network, tmp_path):

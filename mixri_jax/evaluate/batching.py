@@ -1,12 +1,16 @@
-"""Jitted, batched calls over a variable number of detections, padded to a few fixed batch sizes.
+"""Jitted, batched calls over a variable number of detections, padded to a few fixed batch sizes and sharded
+over the local devices.
 
-Each compiled function sees only the shapes of config.eval.batch_sizes, so the count of detections in an image
-never triggers a recompilation; compilation happens in `prepare`, outside the timed part of an image.
+Each compiled function sees only the shapes of config.eval.batch_sizes (rounded up to a multiple of the device
+count), so the count of detections in a batch never triggers a recompilation; compilation happens in
+`prepare`, outside the timed part of an evaluation. `submit` dispatches the device work and returns at once, so
+the host can solve the previous batch's poses while the devices compute the next one.
 """
 from typing import Callable, Sequence
 
 import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def batch_plan(count: int, batch_sizes: Sequence[int]) -> list[tuple[int, int]]:
@@ -31,42 +35,72 @@ def pad_leading(array: np.ndarray, size: int) -> np.ndarray:
   return np.concatenate([array, np.repeat(array[-1:], size - len(array), axis=0)])
 
 
+def eval_devices(count: int = 0) -> list:
+  """The local devices an evaluation shards its batches over: all of them (count 0) or the first `count`."""
+  devices = jax.local_devices()
+  if count < 0 or count > len(devices):
+    raise ValueError(f'config.eval.devices={count}, but this process has {len(devices)} local devices')
+  return devices[:count] if count else devices
+
+
 class PaddedJit:
-  """`fn(params, *arrays)` jitted once per padded batch size and applied chunk by chunk.
+  """`fn(params, *arrays)` jitted once per padded batch size and applied chunk by chunk, each chunk's batch axis
+  split over `devices` (the params replicated on each).
 
   fn: maps params and arrays with a leading batch axis to a pytree of arrays with the same leading axis.
   """
 
-  def __init__(self, fn: Callable, params, batch_sizes: Sequence[int]):
+  def __init__(self, fn: Callable, params, batch_sizes: Sequence[int], devices: Sequence | None = None):
+    devices = list(devices or jax.local_devices()[:1])
+    mesh = Mesh(np.array(devices), ('batch',))
+    self._replicated = NamedSharding(mesh, PartitionSpec())
+    self._split = NamedSharding(mesh, PartitionSpec('batch'))
+    # A batch size is a multiple of the device count, so each device gets whole items.
+    n = len(devices)
+    self._batch_sizes = tuple(sorted({-(-size // n) * n for size in batch_sizes}))
     self._jitted = jax.jit(fn)
-    self._params = params
-    self._batch_sizes = tuple(batch_sizes)
     self._compiled = {}
+    self.set_params(params)
+
+  @property
+  def batch_sizes(self) -> tuple:
+    return self._batch_sizes
 
   def set_params(self, params) -> None:
     """Replaces the params; the compiled functions take them as an argument, so nothing recompiles as long as
     their shapes and dtypes stay."""
-    self._params = params
+    self._params = jax.device_put(params, self._replicated)
+
+  def _key(self, size, arrays):
+    return (size,) + tuple((a.shape[1:], np.dtype(a.dtype)) for a in arrays)
 
   def prepare(self, count: int, *arrays: np.ndarray):
     """Compiles every batch size that `count` items of the example `arrays` (one item or more) will use."""
     for _, size in batch_plan(count, self._batch_sizes):
-      key = (size,) + tuple((a.shape[1:], a.dtype) for a in arrays)
+      key = self._key(size, arrays)
       if key not in self._compiled:
-        padded = [pad_leading(a[:1], size) for a in arrays]
-        self._compiled[key] = self._jitted.lower(self._params, *padded).compile()
+        shapes = [jax.ShapeDtypeStruct((size,) + a.shape[1:], a.dtype, sharding=self._split) for a in arrays]
+        self._compiled[key] = self._jitted.lower(self._params, *shapes).compile()
 
-  def __call__(self, *arrays: np.ndarray):
-    """Applies fn to all items of `arrays` ([count, ...] each). Returns the pytree with numpy leaves [count, ...]."""
+  def submit(self, *arrays: np.ndarray) -> Callable:
+    """Dispatches fn over all items of `arrays` ([count, ...] each) and returns at once; calling the returned
+    function waits for the devices and gives the pytree with numpy leaves [count, ...]."""
     count = len(arrays[0])
     if count == 0:
       raise ValueError('PaddedJit: called with no items')
     self.prepare(count, *arrays)
-    outputs, start = [], 0
+    pending, start = [], 0
     for real, size in batch_plan(count, self._batch_sizes):
-      key = (size,) + tuple((a.shape[1:], a.dtype) for a in arrays)
-      chunk = [pad_leading(a[start:start + real], size) for a in arrays]
-      result = jax.device_get(self._compiled[key](self._params, *chunk))
-      outputs.append(jax.tree.map(lambda x, real=real: np.asarray(x[:real]), result))
+      chunk = [jax.device_put(pad_leading(a[start:start + real], size), self._split) for a in arrays]
+      pending.append((real, self._compiled[self._key(size, arrays)](self._params, *chunk)))
       start += real
-    return jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
+
+    def collect():
+      outputs = [jax.tree.map(lambda x, real=real: np.asarray(x)[:real], jax.device_get(result))
+                 for real, result in pending]
+      return jax.tree.map(lambda *xs: np.concatenate(xs), *outputs)
+    return collect
+
+  def __call__(self, *arrays: np.ndarray):
+    """Applies fn to all items of `arrays` ([count, ...] each). Returns the pytree with numpy leaves [count, ...]."""
+    return self.submit(*arrays)()

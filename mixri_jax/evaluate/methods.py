@@ -1,4 +1,4 @@
-"""The three ways eval.py turns the crops of one image into poses (config.eval.method):
+"""The three ways eval.py turns the crops of a group of detections into poses (config.eval.method):
 
 - 'network': MixRI predicts u_{0,k} and O_{0,k} from the query and the references, then PnP (paper 3.3; docs/PROTOCOL.md, "Pose");
 - 'oracle': the ground-truth u_{0,k}, O_{0,k} (optionally with pixel noise) go into the same PnP: the upper
@@ -88,26 +88,26 @@ def retrieve_views(network, objects: dict, detections, crops, among: str):
   return maps, anchors, similarities
 
 
-def solve_all(references, uvs, occ_probs, detections, crops, config, seeds) -> list[Estimate]:
+def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool=None) -> list[Estimate]:
   """PnP per detection: `pose.solve_pose` on its references' points p_k [N, 3] and the matches u_{0,k} [N, 2]
-  with occlusion probabilities [N], in its crop camera K', with config.eval's tau_occ and RANSAC settings.
+  with occlusion probabilities [N], in its crop camera K', with config.eval's tau_occ and RANSAC settings; on
+  the threads of `pool` (a concurrent.futures executor) where given: each solve is seeded by its detection, so
+  the poses do not depend on the threads.
 
   The CSV score (config.eval.score, checked by run.check_config) is the detection score x the RANSAC inlier
   ratio ('det_x_inliers') or the detection score alone ('det'); a detection without a pose scores 0.
   """
   c = config.eval
-  estimates = []
-  for refs, uv, occ_prob, d, crop, seed in zip(references, uvs, occ_probs, detections, crops, seeds):
+
+  def solve(refs, uv, occ_prob, d, crop, seed):
     solved = pose.solve_pose(refs.points, uv, occ_prob, crop.K_crop, tau_occ=c.tau_occ,
                              reproj_px=c.ransac_reproj_px, iters=c.ransac_iters, min_points=c.min_points,
                              seed=seed)
     if solved is None:
-      estimates.append(Estimate(None, 0.0, refs, uv, occ_prob))
-    else:
-      ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0
-      estimates.append(Estimate(solved.T_m2c, d.score * ratio, refs, uv, occ_prob, solved.inliers,
-                                solved.num_points))
-  return estimates
+      return Estimate(None, 0.0, refs, uv, occ_prob)
+    ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0
+    return Estimate(solved.T_m2c, d.score * ratio, refs, uv, occ_prob, solved.inliers, solved.num_points)
+  return list((pool.map if pool is not None else map)(solve, references, uvs, occ_probs, detections, crops, seeds))
 
 
 def reference_features(network, obj, refs: References) -> np.ndarray:
@@ -122,32 +122,43 @@ def reference_features(network, obj, refs: References) -> np.ndarray:
   return obj.features[key]
 
 
-def network_estimates(network, objects: dict, detections, crops, config, seeds) -> list[Estimate]:
-  """MixRI: one padded batch over the image's detections, then PnP per detection. With
-  config.eval.cache_reference_features the references' features come from the object's cache and only the
-  queries are encoded (MixRI.match); without, each detection encodes its references again, as the paper does."""
+def network_estimates(network, objects: dict, detections, crops, config, seeds, pool=None) -> list[Estimate]:
+  """MixRI over the crops: `submit_network_estimates`, waited for."""
+  return submit_network_estimates(network, objects, detections, crops, config, seeds, pool)()
+
+
+def submit_network_estimates(network, objects: dict, detections, crops, config, seeds, pool=None):
+  """MixRI: padded batches over the detections, dispatched to the devices at once; returns the function that
+  waits for them and solves PnP per detection (on `pool`). With config.eval.cache_reference_features the
+  references' features come from the object's cache and only the queries are encoded (MixRI.match); without,
+  each detection encodes its references again, as the paper does."""
   references = select_references(network, objects, detections, crops, config, seeds)
   queries = np.stack([crop.rgb for crop in crops])
   uv, occ = np.stack([r.uv for r in references]), np.stack([r.occ for r in references])
   if config.eval.cache_reference_features:
     features = np.stack([reference_features(network, objects[d.obj_id], r) for d, r in zip(detections, references)])
-    outputs = network.match(queries, features, uv, occ)
+    pending = network.match.submit(queries, features, uv, occ)
   else:
-    outputs = network.predict(queries, np.stack([r.rgb for r in references]), uv, occ)
-  return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds)
+    pending = network.predict.submit(queries, np.stack([r.rgb for r in references]), uv, occ)
+
+  def collect():
+    outputs = pending()
+    return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds, pool)
+  return collect
 
 
-def oracle_estimates(network, objects: dict, detections, crops, truth, config, seeds) -> list[Estimate]:
+def oracle_estimates(network, objects: dict, detections, crops, truth, config, seeds, pool=None) -> list[Estimate]:
   """The oracle: truth(i, points) gives (u0 [N, 2], O0 [N]) of detection i for its references' points [N, 3],
   or None where the detection shows no ground-truth instance (a false positive gets no pose)."""
   references = select_references(network, objects, detections, crops, config, seeds)
-  estimates = []
-  for i, (refs, d, crop, seed) in enumerate(zip(references, detections, crops, seeds)):
-    matches = truth(i, refs.points)
-    if matches is None:
-      estimates.append(Estimate(None, 0.0, refs))
-    else:
-      estimates += solve_all([refs], [matches[0]], [matches[1]], [d], [crop], config, [seed])
+  matches = [truth(i, refs.points) for i, refs in enumerate(references)]  # in order: the noise is one stream
+  solvable = [i for i, m in enumerate(matches) if m is not None]
+  solved = solve_all([references[i] for i in solvable], [matches[i][0] for i in solvable],
+                     [matches[i][1] for i in solvable], [detections[i] for i in solvable],
+                     [crops[i] for i in solvable], config, [seeds[i] for i in solvable], pool)
+  estimates = [Estimate(None, 0.0, refs) for refs in references]
+  for i, estimate in zip(solvable, solved):
+    estimates[i] = estimate
   return estimates
 
 

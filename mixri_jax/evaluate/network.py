@@ -11,7 +11,7 @@ import orbax.checkpoint as ocp
 from absl import logging
 
 from mixri_jax.batch import zero_model_inputs
-from mixri_jax.evaluate.batching import PaddedJit
+from mixri_jax.evaluate.batching import PaddedJit, eval_devices
 from mixri_jax.model import MixRI
 
 
@@ -132,7 +132,8 @@ def inference_model(config: ml_collections.ConfigDict) -> MixRI:
 
 
 class Network:
-  """MixRI's forward pass and encoder over any number of samples, padded to config.eval.batch_sizes.
+  """MixRI's forward pass and encoder over any number of samples, padded to config.eval.batch_sizes and split
+  over config.eval.devices local devices (0: all).
 
   predict(query [B, R, R, 3] uint8, refs [B, S, R, R, 3] uint8, ref_uv [B, S, N, 2], ref_occ [B, S, N])
     -> {'uv': [B, N, 2] crop pixels, 'occ_prob': [B, N] sigmoid(occ_logit)} numpy;
@@ -155,9 +156,10 @@ class Network:
       outputs = model.apply({'params': params}, query, ref_features, ref_uv, ref_occ, method=MixRI.match)
       return {'uv': outputs['uv'], 'occ_prob': jax.nn.sigmoid(outputs['occ_logit'])}
 
-    self.predict = PaddedJit(forward, params, config.eval.batch_sizes)
-    self.encode = PaddedJit(encode, params, config.eval.batch_sizes)
-    self.match = PaddedJit(match, params, config.eval.batch_sizes)
+    devices = eval_devices(config.eval.devices)
+    self.predict = PaddedJit(forward, params, config.eval.batch_sizes, devices)
+    self.encode = PaddedJit(encode, params, config.eval.batch_sizes, devices)
+    self.match = PaddedJit(match, params, config.eval.batch_sizes, devices)
 
   def set_params(self, params) -> None:
     """Other weights of the same model: the compiled batch shapes are kept."""

@@ -1,16 +1,21 @@
 """`BopEvaluator(config, dataset_dir, detections).run(params, output)` and `evaluate(config, workdir,
 dataset_dir, detections, output)`: BOP inference and scoring (paper 4.2; docs/PROTOCOL.md).
 
-Per object (onboarding, not timed): model, bank, references. Per image: crops of its detections, the method
-(evaluate/methods.py) over all of them in padded jitted batches, PnP; the image's wall time from its first crop
-to its last pose goes on each of its CSV lines (compilation and file reading excluded; detection time excluded,
-as in the paper's speed figures). A detection without a pose is logged and counted, never fatal; so is a
+Per object (onboarding, not timed): model, bank, references. Then the images in groups: the detections of
+consecutive images fill the padded jitted batches together (config.eval.batch_across_images; one image per
+group otherwise), sharded over the local devices (config.eval.devices), and PnP runs on a host thread pool
+(config.eval.pnp_threads) while the devices compute the next group. A group's wall time is shared among its
+images by detection count and goes on their CSV lines (compilation excluded; detection time excluded, as in
+the paper's speed figures). A detection without a pose is logged and counted, never fatal; so is a
 detection, image or object whose input is broken (evaluate/failures.py). The CSV is then scored with the
 built-in BOP19 scorer. Beside the CSV, OUTPUT.errors.jsonl holds each evaluated detection's rotation,
 translation and inlier errors against the gt instance it matches (evaluate/error_report.py); their summary
 goes into the scores as 'errors'.
 """
 import collections
+import concurrent.futures
+import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -52,6 +57,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     raise ValueError(f"eval.fps_per_query draws FPS references per detection; eval.references is {c.references!r}")
   if c.score not in ('det_x_inliers', 'det'):
     raise ValueError(f"eval.score: {c.score!r} is not one of 'det_x_inliers', 'det'")
+  if c.pnp_threads < 0:
+    raise ValueError(f'eval.pnp_threads: {c.pnp_threads} is negative (0 = one per core)')
 
 
 class _Scene:
@@ -194,7 +201,7 @@ class BopEvaluator:
     """The network of this config with `params`: compiled once per model, batch sizes and soft-argmax window in
     the shared dict, its params replaced for later weights."""
     key = ('network', self.config.model.to_json(), tuple(self.config.eval.batch_sizes),
-           self.config.eval.softargmax_radius)
+           self.config.eval.softargmax_radius, self.config.eval.devices)
     if key not in self._shared:
       self._shared[key] = Network(self.config, params)
     network = self._shared[key]
@@ -254,53 +261,53 @@ class BopEvaluator:
 
     rows, results, records, failed, evaluated, times = [], [], [], 0, 0, []
     diameters = self.diameters()
-    for (scene_id, im_id), indexed in tqdm(sorted(self.by_image.items()), desc='images',
-                                           disable=not self.progress):
-      scene = self._scene(scene_id)
-      K = self.cameras[scene_id, im_id].K
-      try:
-        image = bop.read_rgb(bop.rgb_path(scene.path, im_id))
-        depth = scene.depth(im_id) if c.method == 'oracle' or drawn.intersection(i for i, _ in indexed) else None
-      except (OSError, ValueError) as e:
-        file, _, reason = str(e).partition(': ')
-        failures.add('image', file, reason, len(indexed))
-        continue
-      kept = []
-      for index, d in indexed:
-        try:
-          mask = detections_lib.detection_mask(d, scene.path)
-          if mask is not None and mask.shape != image.shape[:2]:
-            raise ValueError(f'its mask is {list(mask.shape)}, the image {list(image.shape[:2])}')
-          kept.append((index, d, mask))
-        except (OSError, ValueError) as e:
-          failures.add('detection', self.detections if d.gt_id is None else scene.path,
-                       f'the detection of object {d.obj_id} in image {scene_id}/{im_id}: {e}')
-      if not kept:
-        continue
-      indices, image_detections, masks = zip(*kept)
-      gt_poses = [scene.gt_pose(d, c.oracle_match_iou) for d in image_detections]
-      methods.warm_up(network, len(image_detections), config)
+    group_size = max(c.batch_sizes)
 
-      start = time.perf_counter()
-      crops = [crop_query(image, K, d.box, mask, config.image_size, config.data.crop_scale,
-                          config.data.mask_background) for d, mask in zip(image_detections, masks)]
-      estimates = _estimates(config, network, self.objects, image_detections, crops, indices, gt_poses, depth,
-                             noise_rng)
-      elapsed = time.perf_counter() - start
-      times.append(elapsed)
-      evaluated += len(image_detections)
+    def finish(group, collect, submit_s):
+      """Waits for a group's estimates and records them. Its time, the host's time to crop and submit it
+      (`submit_s`) plus the time to wait for it and solve its poses, is shared among its images by their
+      detection counts and goes on their CSV lines; the devices' work that overlapped the previous group's
+      PnP is hidden, as it is in the wall time."""
+      nonlocal failed, evaluated
+      began = time.perf_counter()
+      estimates = collect()
+      elapsed = submit_s + time.perf_counter() - began
+      count = sum(len(image.detections) for image in group)
+      estimates = iter(estimates)
+      for image in group:
+        share = elapsed * len(image.detections) / count
+        times.append(share)
+        evaluated += len(image.detections)
+        for (index, d, _), crop, T_gt in zip(image.detections, image.crops, image.gt_poses):
+          estimate = next(estimates)
+          results.append((index, d, estimate))
+          records.append(_error_record(index, d, estimate, T_gt, crop, diameters.get(d.obj_id)))
+          if estimate.T_m2c is None:
+            failed += 1
+            logging.info('no pose for object %d in image %d/%d (box %s)', d.obj_id, image.scene_id, image.im_id,
+                         d.box)
+          else:
+            rows.append((image.scene_id, image.im_id, d.obj_id, estimate.score, estimate.T_m2c, share))
+          if index in drawn:
+            path = os.path.join(vis_dir, f'{image.scene_id:06d}_{image.im_id:06d}_obj{d.obj_id:06d}_det{index}.png')
+            _draw(path, self.objects[d.obj_id], image.rgb, image.K, crop, estimate, T_gt, image.depth, d, config)
 
-      for index, d, estimate, crop, T_gt in zip(indices, image_detections, estimates, crops, gt_poses):
-        results.append((index, d, estimate))
-        records.append(_error_record(index, d, estimate, T_gt, crop, diameters.get(d.obj_id)))
-        if estimate.T_m2c is None:
-          failed += 1
-          logging.info('no pose for object %d in image %d/%d (box %s)', d.obj_id, scene_id, im_id, d.box)
-        else:
-          rows.append((scene_id, im_id, d.obj_id, estimate.score, estimate.T_m2c, elapsed))
-        if index in drawn:
-          path = os.path.join(vis_dir, f'{scene_id:06d}_{im_id:06d}_obj{d.obj_id:06d}_det{index}.png')
-          _draw(path, self.objects[d.obj_id], image, K, crop, estimate, T_gt, depth, d, config)
+    threads = c.pnp_threads or os.cpu_count() or 1
+    with concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else contextlib.nullcontext() as pool:
+      pending = None
+      for group in _groups(self._images(failures, drawn), group_size if c.batch_across_images else 1):
+        methods.warm_up(network, sum(len(image.detections) for image in group), config)
+        began = time.perf_counter()
+        for image in group:
+          image.crops = [crop_query(image.rgb, image.K, d.box, mask, config.image_size, config.data.crop_scale,
+                                    config.data.mask_background) for _, d, mask in image.detections]
+        collect = _submit(config, network, self.objects, group, noise_rng, pool)
+        submit_s = time.perf_counter() - began
+        if pending is not None:
+          finish(*pending)  # the previous group's poses, while the devices compute this group
+        pending = (group, collect, submit_s)
+      if pending is not None:
+        finish(*pending)
 
     csv_io.write_results(output, csv_io.make_estimates(rows))
     records.sort(key=lambda r: r['index'])
@@ -323,6 +330,86 @@ class BopEvaluator:
                    'onboarding_s_per_object': onboarding_s / max(len(self.objects), 1),
                    'errors': error_report.report(records), 'errors_file': errors_file})
     return [(d, estimate) for _, d, estimate in sorted(results, key=lambda r: r[0])], scores
+
+
+  def _images(self, failures, drawn):
+    """The images with something to evaluate, in (scene, image) order, read: _Image with its rgb, camera,
+    depth (oracle and pictures only), gt poses and [(index, detection, mask)]. An unreadable image or mask is
+    recorded in `failures` and skipped."""
+    c = self.config.eval
+    for (scene_id, im_id), indexed in tqdm(sorted(self.by_image.items()), desc='images',
+                                           disable=not self.progress):
+      scene = self._scene(scene_id)
+      try:
+        rgb = bop.read_rgb(bop.rgb_path(scene.path, im_id))
+        depth = scene.depth(im_id) if c.method == 'oracle' or drawn.intersection(i for i, _ in indexed) else None
+      except (OSError, ValueError) as e:
+        file, _, reason = str(e).partition(': ')
+        failures.add('image', file, reason, len(indexed))
+        continue
+      kept = []
+      for index, d in indexed:
+        try:
+          mask = detections_lib.detection_mask(d, scene.path)
+          if mask is not None and mask.shape != rgb.shape[:2]:
+            raise ValueError(f'its mask is {list(mask.shape)}, the image {list(rgb.shape[:2])}')
+          kept.append((index, d, mask))
+        except (OSError, ValueError) as e:
+          failures.add('detection', self.detections if d.gt_id is None else scene.path,
+                       f'the detection of object {d.obj_id} in image {scene_id}/{im_id}: {e}')
+      if kept:
+        yield _Image(scene_id, im_id, rgb, self.cameras[scene_id, im_id].K, depth, kept,
+                     [scene.gt_pose(d, c.oracle_match_iou) for _, d, _ in kept])
+
+
+@dataclasses.dataclass
+class _Image:
+  """One read image and its detections [(index in the detection file, Detection, mask or None)]; crops are
+  added when its group is evaluated."""
+  scene_id: int
+  im_id: int
+  rgb: np.ndarray
+  K: np.ndarray
+  depth: np.ndarray | None
+  detections: list
+  gt_poses: list
+  crops: list | None = None
+
+
+def _groups(images, size):
+  """Consecutive images gathered into groups of at most `size` detections (an image with more is a group of
+  its own): the detections of a group share padded batches (config.eval.batch_across_images)."""
+  group, count = [], 0
+  for image in images:
+    if group and count + len(image.detections) > size:
+      yield group
+      group, count = [], 0
+    group.append(image)
+    count += len(image.detections)
+  if group:
+    yield group
+
+
+def _submit(config, network, objects, group, noise_rng, pool):
+  """Starts config.eval.method over a group's crops; returns the function that waits for its estimates. The
+  network's batches are only dispatched here (PnP waits in the returned function, on `pool`); the baselines
+  run at once."""
+  detections = [d for image in group for _, d, _ in image.detections]
+  seeds = [index for image in group for index, _, _ in image.detections]
+  crops = [crop for image in group for crop in image.crops]
+  method = config.eval.method
+  if method == 'network':
+    return methods.submit_network_estimates(network, objects, detections, crops, config, seeds, pool)
+  if method == 'retrieval':
+    estimates = methods.retrieval_estimates(network, objects, detections, crops, config)
+    return lambda: estimates
+  truths = [(image, crop, T_gt) for image in group for crop, T_gt in zip(image.crops, image.gt_poses)]
+
+  def truth(i, points):
+    image, crop, T_gt = truths[i]
+    return _oracle_truth(points, T_gt, crop, image.depth, config, noise_rng)
+  estimates = methods.oracle_estimates(network, objects, detections, crops, truth, config, seeds, pool)
+  return lambda: estimates
 
 
 def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, detections: str, output: str,
@@ -355,19 +442,6 @@ def _error_record(index, detection, estimate, T_gt, crop, diameter) -> dict:
   record.update(error_report.inlier_stats(points, estimate.uv, estimate.inliers, estimate.T_m2c, crop.K_crop,
                                           crop.M))
   return record
-
-
-def _estimates(config, network, objects, detections, crops, seeds, gt_poses, depth, noise_rng):
-  """config.eval.method over the crops of one image: [methods.Estimate], one per detection."""
-  method = config.eval.method
-  if method == 'network':
-    return methods.network_estimates(network, objects, detections, crops, config, seeds)
-  if method == 'retrieval':
-    return methods.retrieval_estimates(network, objects, detections, crops, config)
-
-  def truth(i, points):
-    return _oracle_truth(points, gt_poses[i], crops[i], depth, config, noise_rng)
-  return methods.oracle_estimates(network, objects, detections, crops, truth, config, seeds)
 
 
 def _oracle_truth(points, T_gt, crop, depth, config, rng):

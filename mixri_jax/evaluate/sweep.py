@@ -1,5 +1,6 @@
 """Sweeps: one process evaluates a list of config overrides (`eval.py ... --sweep 'eval.num_refs=4,8,12,24'`),
-sharing what the settings share: the checkpoint's params (read once per model section), the checked detections
+or of checkpoints (`--sweep 'step=800,1600,2400'`: the learning curve), sharing what the settings share: each
+checkpoint's params (read once per model section), the checked detections
 and cameras, the banks, and the compiled network of each model and batch-size set. Each setting writes its own
 CSV (and its .errors.jsonl), in a folder named after it beside the output; a summary table lists them all,
 with the overall error summary (evaluate/error_report.py) of each.
@@ -62,9 +63,12 @@ def parse_sweeps(config: ml_collections.ConfigDict, specs) -> list[dict]:
     key = key.strip()
     if not sep or not values.strip():
       raise ValueError(f'--sweep: {spec!r} is not FIELD=VALUE1,VALUE2,...')
-    _, _, current = _field(config, key)
+    current = 0 if key == STEP else _field(config, key)[2]
     axes.append([(key, _parse_value(v.strip(), current, key)) for v in values.split(',')])
   return [dict(setting) for setting in itertools.product(*axes)]
+
+
+STEP = 'step'  # the sweep key that picks the checkpoint rather than a config field
 
 
 def setting_name(overrides: dict) -> str:
@@ -77,8 +81,9 @@ def apply(config: ml_collections.ConfigDict, overrides: dict) -> ml_collections.
   config = config.copy_and_resolve_references()
   config.lock()
   for key, value in overrides.items():
-    node, leaf, _ = _field(config, key)
-    node[leaf] = value
+    if key != STEP:
+      node, leaf, _ = _field(config, key)
+      node[leaf] = value
   return config
 
 
@@ -116,9 +121,10 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
     start = time.perf_counter()
     params, step = None, None
     if needs_network(setting_config):
-      key = setting_config.model.to_json()
+      wanted = overrides.get(STEP, checkpoint)
+      key = (setting_config.model.to_json(), wanted)
       if key not in params_of:
-        params_of[key] = restore_params(MixRI(setting_config.model), setting_config, workdir, checkpoint)
+        params_of[key] = restore_params(MixRI(setting_config.model), setting_config, workdir, wanted)
       params, step = params_of[key]
     row = {'setting': name, 'csv': path}
     try:
