@@ -139,6 +139,8 @@ def get_config(arg=None):
   c.eval.batch_sizes = (1, 4, 16)         # detections are padded to one of these: nothing recompiles
   c.eval.batch_across_images = True       # detections of consecutive images share batches (False: per image)
   c.eval.devices = 0                      # local devices the batches are split over; 0 = all
+  c.eval.depth_check = 0.0                # 0 = off (the paper). > 0: a PnP pose whose distance is off the box's by
+                                          # more than a factor 1 + this is moved along its ray to it (a deviation)
   c.eval.pnp_threads = 0                  # host threads solving PnP while the devices compute; 0 = one per core
   c.eval.cache_reference_features = False # True: encode each object's references once and keep them (memory
                                           # for time); False: every detection encodes them again, as the paper

@@ -16,7 +16,8 @@ import numpy as np
 
 from mixri_jax import pose
 from mixri_jax.evaluate import baseline, descriptors
-from mixri_jax.evaluate.onboarding import num_points, per_query_references, reference_crop, retrieved_references
+from mixri_jax.evaluate.onboarding import (box_distance, num_points, per_query_references, reference_crop,
+                                           retrieved_references)
 from mixri_jax.evaluate.references import References
 
 
@@ -88,16 +89,32 @@ def retrieve_views(network, objects: dict, detections, crops, among: str):
   return maps, anchors, similarities
 
 
-def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool=None) -> list[Estimate]:
+def check_depth(T_m2c: np.ndarray, distance: float, tolerance: float) -> np.ndarray:
+  """eval.depth_check: T_m2c unchanged where its distance |t| is within a factor (1 + tolerance) of the box's
+  `distance` (metres), else moved along its ray to that distance (rotation and the image point of the object's
+  origin kept). Returns [4, 4] float64."""
+  T = np.array(T_m2c, np.float64)
+  norm = np.linalg.norm(T[:3, 3])
+  if tolerance > 0 and norm > 0 and abs(np.log(norm / distance)) > np.log1p(tolerance):
+    T[:3, 3] *= distance / norm
+  return T
+
+
+def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool=None,
+              objects=None) -> list[Estimate]:
   """PnP per detection: `pose.solve_pose` on its references' points p_k [N, 3] and the matches u_{0,k} [N, 2]
   with occlusion probabilities [N], in its crop camera K', with config.eval's tau_occ and RANSAC settings; on
   the threads of `pool` (a concurrent.futures executor) where given: each solve is seeded by its detection, so
   the poses do not depend on the threads.
 
   The CSV score (config.eval.score, checked by run.check_config) is the detection score x the RANSAC inlier
-  ratio ('det_x_inliers') or the detection score alone ('det'); a detection without a pose scores 0.
+  ratio ('det_x_inliers') or the detection score alone ('det'); a detection without a pose scores 0. With
+  config.eval.depth_check > 0 (a deviation from the paper, off in its config), a pose whose distance disagrees
+  with the detection box's (`box_distance`, from `objects`) is moved to it (`check_depth`).
   """
   c = config.eval
+  if c.depth_check > 0 and objects is None:
+    raise ValueError('eval.depth_check needs the onboarded objects')
 
   def solve(refs, uv, occ_prob, d, crop, seed):
     solved = pose.solve_pose(refs.points, uv, occ_prob, crop.K_crop, tau_occ=c.tau_occ,
@@ -106,7 +123,10 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
     if solved is None:
       return Estimate(None, 0.0, refs, uv, occ_prob)
     ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0
-    return Estimate(solved.T_m2c, d.score * ratio, refs, uv, occ_prob, solved.inliers, solved.num_points)
+    T = solved.T_m2c
+    if c.depth_check > 0:
+      T = check_depth(T, box_distance(objects[d.obj_id], refs, crop, config), c.depth_check)
+    return Estimate(T, d.score * ratio, refs, uv, occ_prob, solved.inliers, solved.num_points)
   return list((pool.map if pool is not None else map)(solve, references, uvs, occ_probs, detections, crops, seeds))
 
 
@@ -143,7 +163,8 @@ def submit_network_estimates(network, objects: dict, detections, crops, config, 
 
   def collect():
     outputs = pending()
-    return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds, pool)
+    return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds, pool,
+                     objects)
   return collect
 
 
@@ -155,7 +176,7 @@ def oracle_estimates(network, objects: dict, detections, crops, truth, config, s
   solvable = [i for i, m in enumerate(matches) if m is not None]
   solved = solve_all([references[i] for i in solvable], [matches[i][0] for i in solvable],
                      [matches[i][1] for i in solvable], [detections[i] for i in solvable],
-                     [crops[i] for i in solvable], config, [seeds[i] for i in solvable], pool)
+                     [crops[i] for i in solvable], config, [seeds[i] for i in solvable], pool, objects)
   estimates = [Estimate(None, 0.0, refs) for refs in references]
   for i, estimate in zip(solvable, solved):
     estimates[i] = estimate

@@ -26,7 +26,8 @@ class OnboardedObject:
   descriptors: [V, D] unit global descriptors of the bank views or None; retrieved: MixRI+ references by
   retrieved view, filled on first use; view_crops: [V, R, R, 3] the bank views cropped as queries (retrieval);
   features: {reference views: [S, R/8, R/8, D] encoded references} (eval.cache_reference_features), valid for
-  the weights they were encoded with.
+  the weights they were encoded with; distance_scales: {reference views: [S] |t| / f of each reference's
+  query-rule crop} (eval.depth_check, `box_distance`).
   """
   obj_id: int
   mesh: mesh_lib.Mesh
@@ -36,6 +37,20 @@ class OnboardedObject:
   retrieved: dict = dataclasses.field(default_factory=dict)
   view_crops: np.ndarray | None = None
   features: dict = dataclasses.field(default_factory=dict)
+  distance_scales: dict = dataclasses.field(default_factory=dict)
+
+
+def box_distance(obj: OnboardedObject, refs: references.References, crop, config: ml_collections.ConfigDict) -> float:
+  """The distance (metres) at which the object would fill the query crop as it fills its references' crops:
+  the median over the references of |t_ref| f_query / f_ref, every crop made by the query-crop rule (the
+  retrieval baseline's distance, evaluate/baseline.py, over all S references rather than the nearest one).
+  crop: the detection's QueryCrop."""
+  key = tuple(refs.views.tolist())
+  if key not in obj.distance_scales:
+    obj.distance_scales[key] = np.array([
+        np.linalg.norm(np.asarray(obj.bank.T_m2c[v], np.float64)[:3, 3]) / reference_crop(obj.bank, v, config).K_crop[0, 0]
+        for v in refs.views])
+  return float(np.median(obj.distance_scales[key]) * crop.K_crop[0, 0])
 
 
 def object_rng(seed: int, obj_id: int, anchor: int = -1) -> np.random.Generator:
