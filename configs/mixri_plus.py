@@ -1,8 +1,10 @@
 """MixRI+ (paper, supplementary A.3; docs/PROTOCOL.md): 4 references per query retrieved from the 162-view bank.
 
 The top-1 bank view by global descriptor (pooled invariant encoder features), plus the 3 views closest to it in
-out-of-plane distance; the network is trained with 4 references. `get_config('cpu')` / `get_config('tiny')`
-start from those scales instead of the paper's:
+out-of-plane distance; the network is trained with 4 references chosen the same way around the query's true
+rotation (an anchor among its 3 closest bank views, then the anchor's 3 nearest neighbours: data.references =
+'nearest'), so that it learns from references as close to the query as retrieval gives it.
+`get_config('cpu')` / `get_config('tiny')` start from those scales instead of the paper's:
   python eval.py --config configs/mixri_plus.py:cpu --workdir runs/mixri_plus_cpu ...
 """
 from configs import cpu, paper, tiny
@@ -17,5 +19,6 @@ def get_config(arg=None):
   c.num_refs = 4
   c.eval.num_refs = 4
   c.eval.references = 'retrieval'
+  c.data.references = 'nearest'           # trained on references chosen as they are at test time
   c.eval.retrieval_neighbours = 3
   return c

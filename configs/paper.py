@@ -51,6 +51,7 @@ def get_config(arg=None):
   c.data.box_jitter = 0.05                # fraction of the box side, uniform, centre and scale
   c.data.mask_background = True
   c.data.min_visib_fract = 0.1
+  c.data.references = 'fps'               # training references: 'fps' (MixRI) | 'nearest' (MixRI+, as retrieved)
   c.data.augment = True                   # GigaPose query augmentations (supp. A.8)
   c.data.augment_p = 0.8
   c.data.augment_ranges = 'gigapose'      # 'gigapose' | 'mild': the factor ranges (datasets/input/augment.py)

@@ -116,6 +116,28 @@ def render_bank(mesh: Mesh, size: int = 224, subdivisions: int = 2, distance_fac
   return render_views(mesh, icosphere(subdivisions)[0], size, distance_factor, light)
 
 
+def neighbour_views(T_m2c: np.ndarray, anchor: int, neighbours: int) -> np.ndarray:
+  """MixRI+'s references: view `anchor` and the `neighbours` views closest to it in out-of-plane distance.
+
+  T_m2c: [V, 4, 4] poses of the candidate views. Returns [1 + neighbours] int64 indices, the anchor first.
+  """
+  R = np.asarray(T_m2c, np.float64)[:, :3, :3]
+  distance = out_of_plane_distance(R[anchor][None], R)
+  distance[anchor] = -1.0  # the anchor itself comes first even where another view ties at distance 0
+  return np.argsort(distance, kind='stable')[:1 + neighbours].astype(np.int64)
+
+
+def nearest_views(T_m2c: np.ndarray, R_query: np.ndarray, num_views: int, rng: np.random.Generator,
+                  candidates: int = 3) -> np.ndarray:
+  """References chosen as MixRI+ chooses them at test time, for training: an anchor drawn among the
+  `candidates` views closest out of plane to the query's rotation R_query [3, 3] (retrieval finds a close view,
+  not always the closest), then its num_views - 1 nearest neighbours (`neighbour_views`). Returns [S] int64."""
+  R = np.asarray(T_m2c, np.float64)[:, :3, :3]
+  distance = out_of_plane_distance(np.asarray(R_query, np.float64)[None], R)
+  anchor = int(np.argsort(distance, kind='stable')[int(rng.integers(candidates))])
+  return neighbour_views(T_m2c, anchor, num_views - 1)
+
+
 def select_views(T_m2c: np.ndarray, num_views: int, rng: np.random.Generator) -> np.ndarray:
   """S views by farthest point sampling on the out-of-plane distance, from a random first view.
 

@@ -11,7 +11,7 @@ from mixri_jax import refs
 from mixri_jax.config import load_config
 from mixri_jax.datasets.engine import objects, scenes, synthetic, textures
 from mixri_jax.datasets.preparation import prepare, shards
-from mixri_jax.geometry import camera
+from mixri_jax.geometry import camera, rotations
 from mixri_jax.geometry.rotations import transform_points
 from mixri_jax.mesh import Mesh
 from mixri_jax.render import Light, render_scene
@@ -160,3 +160,27 @@ def test_command_lines_generate_and_prepare(tmp_path):
   assert f'{out}/train: complete' in result.stdout
   index = shards.read_index(os.path.join(out, 'train'))
   assert len(index) == 2 and shards.open_array(index[0][0]).dtype['points'].shape == (16, 3)
+
+
+def test_mixri_plus_trains_on_the_views_around_the_querys_rotation():
+  # data.references = 'nearest': an anchor among the 3 bank views closest to the query's rotation out of plane,
+  # then its 3 nearest neighbours, as retrieval gives them at test time; FPS spreads them instead.
+  mesh = _smooth_object()
+  scene_config = scenes.SceneConfig(height=120, width=160, objects=(1, 1), distractors=(0, 0), depth=(0.35, 0.4),
+                                    light=FLAT)
+  scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
+  config = load_config('configs/mixri_plus.py:tiny', {'image_size': 64, 'num_points': 32})
+  bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
+  views = shards.views_of_bank(bank)
+  R = np.asarray(views['T_m2c'], np.float64)[:, :3, :3]
+  to_query = rotations.out_of_plane_distance(scene.instances[0].T_m2c[:3, :3][None], R)
+  closest = set(np.argsort(to_query)[:3].tolist())
+  spreads = {}
+  for choice in ('nearest', 'fps'):
+    config.data.references = choice
+    ids = [prepare.make_sample(scene, 0, views, config, np.random.default_rng(seed))['ref_ids'] for seed in range(6)]
+    if choice == 'nearest':
+      assert all(int(i[0]) in closest for i in ids) and all(np.array_equal(i, refs.neighbour_views(
+          views['T_m2c'], int(i[0]), 3)) for i in ids)
+    spreads[choice] = np.mean([to_query[i].max() for i in ids])
+  assert spreads['nearest'] < 0.5 * spreads['fps']

@@ -10,7 +10,6 @@ import numpy as np
 from mixri_jax import correspond, refs
 from mixri_jax.datasets.formats import bop
 from mixri_jax.datasets.preparation.banks import BankCache
-from mixri_jax.geometry.rotations import out_of_plane_distance
 from mixri_jax.mesh import load_mesh
 
 
@@ -64,9 +63,6 @@ def fps_views(bank: refs.RefBank, num_refs: int, rng: np.random.Generator) -> np
 def neighbour_views(bank: refs.RefBank, anchor: int, neighbours: int) -> np.ndarray:
   """MixRI+: the retrieved view `anchor` and the `neighbours` views closest to it in out-of-plane distance.
 
-  Returns [1 + neighbours] int64 bank indices, the anchor first.
+  Returns [1 + neighbours] int64 bank indices, the anchor first (refs.neighbour_views).
   """
-  R = np.asarray(bank.T_m2c, np.float64)[:, :3, :3]
-  distance = out_of_plane_distance(R[anchor][None], R)
-  distance[anchor] = -1.0  # the anchor itself comes first even where another view ties at distance 0
-  return np.argsort(distance, kind='stable')[:1 + neighbours].astype(np.int64)
+  return refs.neighbour_views(bank.T_m2c, anchor, neighbours)

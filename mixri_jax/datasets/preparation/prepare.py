@@ -56,7 +56,9 @@ def bank_cache(out, source, image_size):
 # The config fields a prepared split depends on, besides the source: meta.json records them, and preparing into
 # a folder made with other values is refused rather than mixing two recipes under one label.
 RECIPE_FIELDS = ('seed', 'image_size', 'num_refs', 'num_points', 'data.box_jitter', 'data.crop_scale',
-                 'data.mask_background', 'data.min_visib_fract', 'data.occlusion_tau', 'data.erode_iterations')
+                 'data.mask_background', 'data.min_visib_fract', 'data.occlusion_tau', 'data.erode_iterations',
+                 'data.references')
+REFERENCES = ('fps', 'nearest')
 
 
 def recipe(config, source_root, source):
@@ -99,7 +101,12 @@ def make_sample(scene, instance_index, views, config, rng):
   box = jitter_box(instance.bbox_visib, data.box_jitter, rng)
   crop = crop_query(scene.rgb, scene.K, box, instance.mask_visib, size, data.crop_scale, data.mask_background)
   depth = camera.warp_crop(scene.depth, crop.M, size, nearest=True)
-  ref_ids = refs.select_views(views['T_m2c'], config.num_refs, rng)
+  if data.references == 'nearest':  # MixRI+ (configs/mixri_plus.py): as retrieval chooses them at test time
+    ref_ids = refs.nearest_views(views['T_m2c'], instance.T_m2c[:3, :3], config.num_refs, rng)
+  elif data.references == 'fps':
+    ref_ids = refs.select_views(views['T_m2c'], config.num_refs, rng)
+  else:
+    raise ValueError(f'config.data.references: {data.references!r} is not one of {REFERENCES}')
   chosen = views[ref_ids]
   points, ref_uv, ref_occ = correspond.reference_correspondences(
       chosen['depth'], chosen['depth'] > 0, chosen['K'], chosen['T_m2c'], config.num_points, rng,
