@@ -1,8 +1,11 @@
 """Plots a training run's learning curve (metrics.jsonl): training and validation loss, and the validation
-location error and occlusion accuracy, against steps; with --ar (bench/curve_ar.sh's output) also the test AR.
+location error and occlusion accuracy, against steps; and AR: the trainer's own BOP evaluations (config.evals,
+`bop_AR` in metrics.jsonl) and any --ar file: bench/curve_ar.sh's JSON lines, or the summary of a checkpoint
+sweep (`eval.py ... --sweep step=800,1600,...` writes OUTPUT_DIR/METHOD_DATASET-SPLIT.sweep.csv).
 
   python bench/learning_curve.py --workdir runs/cpu --out results/cpu_curve.png [--ar results/cpu/curve_ar.jsonl]
 """
+import csv
 import json
 import os
 
@@ -16,7 +19,17 @@ from mixri_jax.train.metrics import read_metrics  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Training directory with metrics.jsonl.', required=True)
 _OUT = flags.DEFINE_string('out', None, 'The png to write.', required=True)
-_AR = flags.DEFINE_string('ar', None, 'JSON lines {step, AR, ...} from bench/curve_ar.sh.')
+_AR = flags.DEFINE_multi_string('ar', [], 'JSON lines {step, AR, ...} (bench/curve_ar.sh) or a step sweep\'s '
+                                '.sweep.csv; several allowed.')
+_AR_LABELS = flags.DEFINE_list('ar_labels', [], 'Legend of each --ar (default: its file name).')
+
+
+def read_ar(path):
+  """[(step, AR)] of a curve file: JSON lines with step and AR, or a sweep summary CSV (checkpoint_step, AR)."""
+  with open(path) as f:
+    if path.endswith('.csv'):
+      return [(int(row['checkpoint_step']), float(row['AR'])) for row in csv.DictReader(f) if row.get('AR')]
+    return [(int(r['step']), float(r['AR'])) for r in map(json.loads, f) if r.get('AR') is not None]
 
 
 def main(argv):
@@ -25,7 +38,11 @@ def main(argv):
   records = read_metrics(_WORKDIR.value)
   train = [r for r in records if 'loss' in r]
   val = [r for r in records if 'val_loss' in r]
-  ar = [json.loads(line) for line in open(_AR.value)] if _AR.value else []
+  labels = _AR_LABELS.value or [os.path.basename(path) for path in _AR.value]
+  ar = [(label, sorted(read_ar(path))) for label, path in zip(labels, _AR.value)]
+  trained = [(r['step'], r['bop_AR']) for r in records if 'bop_AR' in r]
+  if trained:
+    ar.append(('evaluated while training (config.evals)', trained))
   figure, axes = plt.subplots(1, 4 if ar else 3, figsize=(17 if ar else 13, 3.6))
   axes[0].plot([r['step'] for r in train], [r['loss'] for r in train], label='train L', alpha=0.6)
   axes[0].plot([r['step'] for r in val], [r['val_loss'] for r in val], 'o-', label='validation L')
@@ -34,16 +51,18 @@ def main(argv):
   axes[1].set_title('location error of visible points (crop px)')
   axes[2].plot([r['step'] for r in val], [r['val_occ_accuracy'] for r in val], 'o-', label='validation')
   axes[2].set_title('occlusion accuracy')
+  for label, points in ar:
+    axes[3].plot([step for step, _ in points], [100 * value for _, value in points], 'o-', label=label)
   if ar:
-    axes[3].plot([r['step'] for r in ar], [100 * r['AR'] for r in ar], 'o-', label='MixRI, S = 8')
-    axes[3].set_title('AR on the novel-object test set (%)')
+    axes[3].set_title('AR (%)')
   for axis in axes:
     axis.set_xlabel('step')
     axis.legend()
   figure.tight_layout()
   os.makedirs(os.path.dirname(_OUT.value) or '.', exist_ok=True)
   figure.savefig(_OUT.value, dpi=90)
-  print(json.dumps({'steps': train[-1]['step'], 'final_val': val[-1] if val else None}))
+  print(json.dumps({'steps': train[-1]['step'], 'final_val': val[-1] if val else None,
+                    'ar': {label: points for label, points in ar}}))
 
 
 if __name__ == '__main__':
