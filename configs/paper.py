@@ -28,6 +28,7 @@ def get_config(arg=None):
   c.model.saf_iters = 2                   # n2
   c.model.marq_iters = 2                  # n3
   c.model.use_sap = True
+  c.model.query_position_encoding = True  # the sine encoding added to the query's feature cells too (ablation)
   c.model.use_saf = True
   c.model.use_marq = True
   c.model.head_channels = 16              # channels of the Conv3D backbone over the cost volume

@@ -268,3 +268,13 @@ def test_remat_changes_neither_the_outputs_nor_the_gradients(tiny):
   np.testing.assert_allclose(got_loss, want_loss, rtol=1e-6)
   for got, want in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_the_query_position_encoding_switch_keeps_the_params_and_changes_the_outputs(tiny):
+  config, _, params, batch, _ = tiny
+  off = load_config('configs/tiny.py', {'model.query_position_encoding': False})
+  assert jax.tree.map(jnp.shape, _init(off, batch)) == jax.tree.map(jnp.shape, params)
+  inputs = [batch[k] for k in INPUTS]
+  on_out = MixRI(config.model).apply({'params': params}, *inputs)
+  off_out = MixRI(off.model).apply({'params': params}, *inputs)
+  assert np.abs(np.asarray(on_out['heatmap']) - np.asarray(off_out['heatmap'])).max() > 1e-4

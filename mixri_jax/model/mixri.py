@@ -74,7 +74,8 @@ class MixRI(nn.Module):
     ref_cells = pixels_to_cells(ref_uv.astype(jnp.float32), STRIDE)
     tokens = jax.vmap(jax.vmap(bilinear_sample))(ref_maps, ref_cells)        # F^ [B, S, N, D]
     tokens = tokens + sine_encoding(ref_cells, dim).astype(tokens.dtype)
-    query_map = query_map + sine_encoding(cell_centres(height, width), dim).astype(query_map.dtype)
+    if self.config.query_position_encoding:  # the paper's; off, cross-attention sees no query position prior
+      query_map = query_map + sine_encoding(cell_centres(height, width), dim).astype(query_map.dtype)
 
     fused, query_tokens = self.mixer(tokens, ref_occ < 0.5, query_map.reshape(batch, height * width, dim))
     heatmap, occ_logit = self.heads(fused, query_tokens.reshape(batch, height, width, dim))
