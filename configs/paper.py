@@ -146,6 +146,7 @@ def get_config(arg=None):
   c.eval.pnp_threads = 0                  # host threads solving PnP while the devices compute; 0 = one per core
   c.eval.cache_reference_features = False # True: encode each object's references once and keep them (memory
                                           # for time); False: every detection encodes them again, as the paper
+  c.eval.reference_feature_dir = ''       # with the cache: also keep the features on disk here ('' = memory only)
   c.eval.references = 'fps'               # 'fps' (MixRI) | 'retrieval' (MixRI+, 4 refs)
   c.eval.fps_per_query = False            # fps: True draws the S views per detection (the paper's "for each
                                           # inference"); False: one fixed set per object

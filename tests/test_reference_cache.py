@@ -67,3 +67,34 @@ def test_an_evaluation_with_the_cache_encodes_each_objects_references_once_to_th
   first, second = (csv_io.read_results(p) for p in outputs)
   np.testing.assert_array_equal(first.obj_id, second.obj_id)
   np.testing.assert_allclose(first.T_m2c[:, :3, 3], second.T_m2c[:, :3, 3], rtol=1e-3, atol=1e-4)
+
+
+def test_reference_features_on_disk_are_read_back_for_the_same_weights_only(tmp_path, caplog):
+  import types  # pylint: disable=import-outside-toplevel
+  from mixri_jax.evaluate import methods  # pylint: disable=import-outside-toplevel
+  from mixri_jax.evaluate.references import References  # pylint: disable=import-outside-toplevel
+  calls = []
+
+  def encode(images):
+    calls.append(len(images))
+    return np.full((len(images), 2, 2, 4), float(len(calls)), np.float32)
+  refs = References(views=np.array([3, 7]), rgb=np.zeros((2, 16, 16, 3), np.uint8), uv=np.zeros((2, 5, 2)),
+                    occ=np.zeros((2, 5)), points=np.zeros((5, 3)))
+
+  def fresh_object():
+    return types.SimpleNamespace(obj_id=4, features={}, fps=refs, retrieved={})
+  network = types.SimpleNamespace(encode=encode, digest='a1')
+  first = methods.reference_features(network, fresh_object(), refs, str(tmp_path))
+  assert calls == [2] and len(os.listdir(tmp_path)) == 1
+  again = methods.reference_features(network, fresh_object(), refs, str(tmp_path))  # a new process, in effect
+  assert calls == [2]
+  np.testing.assert_array_equal(again, first)
+  other = types.SimpleNamespace(encode=encode, digest='b2')  # other weights: encoded, never read
+  methods.reference_features(other, fresh_object(), refs, str(tmp_path))
+  assert calls == [2, 2] and len(os.listdir(tmp_path)) == 2
+  (path,) = [p for p in os.listdir(tmp_path) if p.endswith('_a1.npy')]
+  (tmp_path / path).write_bytes(b'not an array')
+  with caplog.at_level('WARNING'):
+    repaired = methods.reference_features(network, fresh_object(), refs, str(tmp_path))
+  assert calls == [2, 2, 2] and 'unreadable reference features' in caplog.text
+  assert np.load(tmp_path / path).shape == repaired.shape

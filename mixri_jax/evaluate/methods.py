@@ -10,11 +10,15 @@ References are config.eval.references: 'fps' (MixRI, fixed per object, or drawn 
 eval.fps_per_query) or 'retrieval' (MixRI+, per query).
 """
 import dataclasses
+import hashlib
+import os
 
 import ml_collections
 import numpy as np
+from absl import logging
 
 from mixri_jax import pose
+from mixri_jax.files import atomic_write
 from mixri_jax.evaluate import baseline, descriptors
 from mixri_jax.evaluate.onboarding import (box_distance, num_points, per_query_references, reference_crop,
                                            retrieved_references)
@@ -130,16 +134,34 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
   return list((pool.map if pool is not None else map)(solve, references, uvs, occ_probs, detections, crops, seeds))
 
 
-def reference_features(network, obj, refs: References) -> np.ndarray:
+def reference_features(network, obj, refs: References, folder: str = '') -> np.ndarray:
   """config.eval.cache_reference_features: f_enc of the references `refs` of object `obj` [S, R/8, R/8, D]
-  float32, encoded once with the current weights and kept on the object (OnboardedObject.features)."""
+  float32, encoded once with the current weights and kept on the object (OnboardedObject.features) and, with
+  `folder` (config.eval.reference_feature_dir), on disk: FOLDER/obj_ID_VIEWS_WEIGHTS.npy, named by the object,
+  its reference views and the network's model and weights (Network.digest), so other weights never read them.
+  An unreadable file is encoded again and rewritten, with a warning."""
   key = tuple(refs.views.tolist())
-  if key not in obj.features:
-    features = np.asarray(network.encode(refs.rgb), np.float32)
-    if refs is not obj.fps and not any(refs is kept for kept in obj.retrieved.values()):
-      return features  # a set drawn for one query (eval.fps_per_query): nothing to reuse, nothing kept
-    obj.features[key] = features
-  return obj.features[key]
+  if key in obj.features:
+    return obj.features[key]
+  kept = refs is obj.fps or any(refs is r for r in obj.retrieved.values())
+  path = None
+  if folder and kept:
+    views = hashlib.blake2b(np.asarray(refs.views, np.int64).tobytes(), digest_size=6).hexdigest()
+    path = os.path.join(folder, f'obj_{obj.obj_id:06d}_{views}_{network.digest}.npy')
+    if os.path.exists(path):
+      try:
+        obj.features[key] = np.load(path, allow_pickle=False)
+        return obj.features[key]
+      except (OSError, ValueError) as e:
+        logging.warning('%s: unreadable reference features (%s); encoding them again', path, e)
+  features = np.asarray(network.encode(refs.rgb), np.float32)
+  if not kept:
+    return features  # a set drawn for one query (eval.fps_per_query): nothing to reuse, nothing kept
+  obj.features[key] = features
+  if path is not None:
+    os.makedirs(folder, exist_ok=True)
+    atomic_write(path, lambda f: np.save(f, features, allow_pickle=False))
+  return features
 
 
 def network_estimates(network, objects: dict, detections, crops, config, seeds, pool=None) -> list[Estimate]:
@@ -156,7 +178,9 @@ def submit_network_estimates(network, objects: dict, detections, crops, config, 
   queries = np.stack([crop.rgb for crop in crops])
   uv, occ = np.stack([r.uv for r in references]), np.stack([r.occ for r in references])
   if config.eval.cache_reference_features:
-    features = np.stack([reference_features(network, objects[d.obj_id], r) for d, r in zip(detections, references)])
+    folder = config.eval.reference_feature_dir
+    features = np.stack([reference_features(network, objects[d.obj_id], r, folder)
+                         for d, r in zip(detections, references)])
     pending = network.match.submit(queries, features, uv, occ)
   else:
     pending = network.predict.submit(queries, np.stack([r.rgb for r in references]), uv, occ)

@@ -156,13 +156,24 @@ class Network:
       outputs = model.apply({'params': params}, query, ref_features, ref_uv, ref_occ, method=MixRI.match)
       return {'uv': outputs['uv'], 'occ_prob': jax.nn.sigmoid(outputs['occ_logit'])}
 
+    self._model_json = inference_model(config).config.to_json()
     devices = eval_devices(config.eval.devices)
     self.predict = PaddedJit(forward, params, config.eval.batch_sizes, devices)
     self.encode = PaddedJit(encode, params, config.eval.batch_sizes, devices)
     self.match = PaddedJit(match, params, config.eval.batch_sizes, devices)
+    self.digest = self._weights_digest(params)
+
+  def _weights_digest(self, params) -> str:
+    """What these weights compute, as a short hex string: the model config and every array's checksum (it
+    names the on-disk reference features, config.eval.reference_feature_dir)."""
+    digest = hashlib.blake2b(self._model_json.encode(), digest_size=8)
+    for leaf in jax.tree.leaves(params):
+      digest.update(_digest(np.asarray(jax.device_get(leaf))).encode())
+    return digest.hexdigest()
 
   def set_params(self, params) -> None:
     """Other weights of the same model: the compiled batch shapes are kept."""
+    self.digest = self._weights_digest(params)
     self.predict.set_params(params)
     self.encode.set_params(params)
     self.match.set_params(params)

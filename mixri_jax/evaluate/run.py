@@ -249,7 +249,7 @@ class BopEvaluator:
         obj.features.clear()
         add_descriptors(obj, network, config)
         if c.cache_reference_features and c.method == 'network' and obj.fps is not None:
-          methods.reference_features(network, obj, obj.fps)
+          methods.reference_features(network, obj, obj.fps, c.reference_feature_dir)
       self._descriptors_of = weights
       onboarding_s += time.perf_counter() - start
     noise_rng = np.random.default_rng([config.seed, 1])
