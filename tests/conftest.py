@@ -55,6 +55,7 @@ SLOW = {
     'test_eval_checkpoints.py::test_eval_py_names_a_missing_step_in_one_line': 'eval.py in a subprocess',
     'test_eval_reproducible.py::test_eval_py_twice_on_the_same_network_writes_the_same_csv':
         'eval.py twice in subprocesses',
+    'test_eval_batching.py::test_two_devices_give_the_poses_of_one': 'evaluates on two host devices in a subprocess',
 }
 
 

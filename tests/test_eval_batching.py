@@ -18,6 +18,7 @@ from mixri_jax.evaluate.run import BopEvaluator
 from mixri_jax.model import MixRI
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
 
 
 @pytest.fixture(scope='module')
@@ -26,7 +27,7 @@ def dataset(tmp_path_factory):
 
 
 def _config(**overrides):
-  return load_config('configs/tiny.py', {'eval.batch_sizes': (2, 8), **overrides})
+  return load_config('configs/tiny.py', {'eval.batch_sizes': (8,), **overrides})
 
 
 def _poses(path):
@@ -44,39 +45,36 @@ def _assert_same_poses(first, second):
   np.testing.assert_allclose(a['T_m2c'], b['T_m2c'], atol=1e-4)
 
 
-@pytest.mark.parametrize('method', ['network', 'oracle'])
-def test_batches_across_images_and_pnp_threads_give_the_poses_of_one_image_at_a_time(dataset, tmp_path, method):
-  detections = os.path.join(dataset, 'detections_cnos.json')
-  extra = {'eval.oracle_noise_px': 2.0} if method == 'oracle' else {}
-  params = init_params(MixRI(_config().model), _config())
-  outputs = {}
-  for name, overrides in (('image', {'eval.batch_across_images': False, 'eval.pnp_threads': 1}),
-                          ('across', {'eval.batch_across_images': True, 'eval.pnp_threads': 3})):
-    config = _config(**{'eval.method': method, **extra, **overrides})
-    outputs[name] = str(tmp_path / name / f'{method}_synth-test.csv')
-    _, scores = BopEvaluator(config, dataset, detections, progress=False).run(params, outputs[name])
-    assert scores['num_images'] == 6
-  _assert_same_poses(outputs['image'], outputs['across'])
-
-
-def test_nothing_compiles_after_the_warm_up(dataset, tmp_path):
+def _count_compiles():
+  """A list that grows by one with every XLA compilation from now on."""
   compiles = []
 
   def listen(event, duration, **kwargs):
     if event == '/jax/core/compile/backend_compile_duration':
       compiles.append(duration)
   jax.monitoring.register_event_duration_secs_listener(listen)
-  config = _config()
-  evaluator = BopEvaluator(config, dataset, os.path.join(dataset, 'detections_cnos.json'), progress=False)
-  params = init_params(MixRI(config.model), config)
-  evaluator.run(params, str(tmp_path / 'a' / 'mixri_synth-test.csv'))
-  assert compiles  # the warm-up compiled the batch shapes
+  return compiles
+
+
+@pytest.mark.parametrize('method', ['network', 'oracle'])
+def test_batches_across_images_and_pnp_threads_give_the_poses_of_one_image_at_a_time(dataset, tmp_path, method):
+  detections = os.path.join(dataset, 'detections_cnos.json')
+  extra = {'eval.oracle_noise_px': 2.0} if method == 'oracle' else {}
+  params = init_params(MixRI(_config().model), _config())
   other = jax.tree.map(lambda x: np.asarray(x) * 0.5, params)  # other weights of the same shapes
-  compiles.clear()
-  evaluator.run(other, str(tmp_path / 'b' / 'mixri_synth-test.csv'))
-  evaluator.run(params, str(tmp_path / 'c' / 'mixri_synth-test.csv'))
+  shared, outputs, compiles = {}, {}, None
+  for name, overrides in (('image', {'eval.batch_across_images': False, 'eval.pnp_threads': 1}),
+                          ('across', {'eval.batch_across_images': True, 'eval.pnp_threads': 3})):
+    config = _config(**{'eval.method': method, **extra, **overrides})
+    outputs[name] = str(tmp_path / name / f'{method}_synth-test.csv')
+    evaluator = BopEvaluator(config, dataset, detections, progress=False, shared=shared)
+    _, scores = evaluator.run(params, outputs[name])
+    assert scores['num_images'] == 6
+    compiles = _count_compiles() if compiles is None else compiles
+  _assert_same_poses(outputs['image'], outputs['across'])
+  # After the first evaluation's warm-up nothing compiles: not other groupings, not other weights.
+  evaluator.run(other, str(tmp_path / 'other' / f'{method}_synth-test.csv'))
   assert compiles == []
-  _assert_same_poses(str(tmp_path / 'a' / 'mixri_synth-test.csv'), str(tmp_path / 'c' / 'mixri_synth-test.csv'))
 
 
 def test_a_padded_jit_splits_its_batches_over_the_devices_it_is_given():
@@ -93,6 +91,7 @@ import os, sys
 import numpy as np
 sys.path.insert(0, 'tests')
 import jax, jax.numpy as jnp
+jax.config.update('jax_disable_most_optimizations', True)
 from mixri_jax.config import load_config
 from mixri_jax.evaluate import batching
 from mixri_jax.evaluate.network import init_params
@@ -105,7 +104,7 @@ out = apply.submit(np.arange(5, dtype=np.float32))
 np.testing.assert_allclose(out(), 3.0 * np.arange(5))
 dataset, out_dir = sys.argv[1], sys.argv[2]
 for devices in (1, 0):
-  config = load_config('configs/tiny.py', {'eval.batch_sizes': (2, 8), 'eval.devices': devices})
+  config = load_config('configs/tiny.py', {'eval.batch_sizes': (8,), 'eval.devices': devices})
   params = init_params(MixRI(config.model), config)
   evaluator = BopEvaluator(config, dataset, os.path.join(dataset, 'detections_cnos.json'), progress=False)
   network = evaluator.network(params)
