@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # AR on the embedded novel-object BOP test set at every checkpoint in CKPTS (a run's checkpoints/ folder, or a
 # folder of copies of its checkpoints/<step> folders, see RESULTS.md) whose step is a multiple of EVERY
-# (default 400), through eval.py --step; one JSON line per step into OUT. SEED=1 scores the held-out BOP set
-# instead (bench/bop_set.sh).
+# (default 400): one eval.py --sweep step=... (one process: inputs checked, objects onboarded and the network
+# compiled once), then one JSON line per step into OUT. SEED=1 scores the held-out BOP set instead
+# (bench/bop_set.sh).
 #   [EVERY=400] bash bench/curve_ar.sh runs/cpu/checkpoints results/cpu/curve_ar.jsonl [configs/cpu.py]
 set -euo pipefail
 CKPTS=$1
@@ -19,12 +20,10 @@ if [[ "$(basename "$CKPTS")" == checkpoints ]]; then
 else  # a folder of step folders: seen as a workdir's checkpoints/ through a link, nothing copied
   WORKDIR="$SCRATCH/workdir" && mkdir -p "$WORKDIR" && ln -s "$(realpath "$CKPTS")" "$WORKDIR/checkpoints"
 fi
+STEPS=$(ls "$CKPTS" | grep -E '^[0-9]+$' | sort -n | awk -v every="$EVERY" '$1 % every == 0' | paste -sd, -)
+[[ -n "$STEPS" ]] || { echo "curve_ar.sh: no checkpoint in $CKPTS at a multiple of $EVERY" >&2; exit 1; }
 mkdir -p "$(dirname "$OUT")"
-: >"$OUT"
-for step in $(ls "$CKPTS" | grep -E '^[0-9]+$' | sort -n); do
-  (( step % EVERY == 0 )) || continue
-  $PY eval.py --config "$CONFIG" --workdir "$WORKDIR" --step "$step" --dataset_dir "$DATASET" \
-    --detections "$DETECTIONS" --output "$SCRATCH/mixri_synth-test.csv" 2>"$SCRATCH/eval.log" | tail -n 1 |
-    $PY -c "import json, sys; r = json.loads(sys.stdin.read()); print(json.dumps({'step': r['checkpoint_step'], **{k: r[k] for k in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD')}}))" |
-    tee -a "$OUT"
-done
+$PY eval.py --config "$CONFIG" --workdir "$WORKDIR" --dataset_dir "$DATASET" --detections "$DETECTIONS" \
+  --output "$SCRATCH/mixri_synth-test.csv" --sweep "step=$STEPS" 2>"$SCRATCH/eval.log" | tail -n 1 |
+  $PY -c "import json, sys; [print(json.dumps({'step': r['checkpoint_step'], **{k: r.get(k) for k in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD')}})) for r in json.loads(sys.stdin.read())]" |
+  tee "$OUT"
