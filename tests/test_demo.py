@@ -101,6 +101,7 @@ def _tiny(data, **overrides):
 
 
 @pytest.mark.slow  # trains the tiny config twice
+@pytest.mark.usefixtures('fast_compiles')  # compile-bound: two tiny trainings and six evaluations
 def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_model_has_its_own_workdir(
     tmp_path, monkeypatch, capsys):
   monkeypatch.chdir(tmp_path)

@@ -50,6 +50,7 @@ def test_eval_py_twice_on_the_same_network_writes_the_same_csv(dataset, tmp_path
         [sys.executable, 'eval.py', '--config', 'configs/tiny.py', '--config.eval.random_init=True',
          '--config.eval.batch_sizes=(4,)', '--workdir', str(tmp_path / 'none'), '--dataset_dir', dataset,
          '--detections', os.path.join(dataset, 'detections_cnos.json'), '--output', outputs[-1]],
-        cwd=ROOT, capture_output=True, text=True, timeout=600)
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
+        env={**os.environ, 'JAX_DISABLE_MOST_OPTIMIZATIONS': '1'})  # compile-bound; the same flag for both runs
     assert result.returncode == 0, result.stderr[-2000:]
   _assert_same_but_time(*outputs)
