@@ -91,11 +91,15 @@ def _split_names(folder, split):
 def user_meshes(folder, split, units='m', folder_split=None, first_id=None):
   """{obj_id: Mesh} of a user folder, ids from `first_id` (default: the start of the split's id range) in file
   order. units: 'm' or 'mm', the unit of the files; folder_split: only the objects objects.json puts there."""
-  if units not in UNITS:
-    raise ValueError(f'{folder}: mesh units must be one of {sorted(UNITS)}, not {units!r}')
-  paths = user_mesh_paths(folder, folder_split)
   first = SPLIT_START[split] if first_id is None else first_id
-  return {first + i: mesh_lib.load_mesh(p, UNITS[units]) for i, p in enumerate(paths)}
+  return load_meshes(user_mesh_paths(folder, folder_split), first, units)
+
+
+def load_meshes(paths, first_id, units='m'):
+  """{first_id + i: Mesh} of the mesh files `paths` (obj, ply or glb in `units`, 'm' or 'mm'), in order."""
+  if units not in UNITS:
+    raise ValueError(f'mesh units must be one of {sorted(UNITS)}, not {units!r}')
+  return {first_id + i: mesh_lib.load_mesh(p, UNITS[units]) for i, p in enumerate(paths)}
 
 
 def object_weights(meshes, user_ids, user_fraction):

@@ -64,8 +64,7 @@ def split_meshes(config, split, progress=True):
   paths = scan_paths(config, split)
   if not paths:
     return meshes, scene
-  first = synthetic.SPLIT_START[split] + synthetic.USER_ID_OFFSET
-  scans = {first + i: synthetic.mesh_lib.load_mesh(p, synthetic.UNITS[d.scan_units]) for i, p in enumerate(paths)}
+  scans = synthetic.load_meshes(paths, synthetic.SPLIT_START[split] + synthetic.USER_ID_OFFSET, d.scan_units)
   meshes.update(scans)
   pool = tuple(m.texture for m in scans.values() if m.texture is not None) if d.synthetic_scan_textures else ()
   return meshes, dataclasses.replace(scene, texture_pool=pool,
