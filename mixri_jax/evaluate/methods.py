@@ -164,11 +164,6 @@ def reference_features(network, obj, refs: References, folder: str = '') -> np.n
   return features
 
 
-def network_estimates(network, objects: dict, detections, crops, config, seeds, pool=None) -> list[Estimate]:
-  """MixRI over the crops: `submit_network_estimates`, waited for."""
-  return submit_network_estimates(network, objects, detections, crops, config, seeds, pool)()
-
-
 def submit_network_estimates(network, objects: dict, detections, crops, config, seeds, pool=None):
   """MixRI: padded batches over the detections, dispatched to the devices at once; returns the function that
   waits for them and solves PnP per detection (on `pool`). With config.eval.cache_reference_features the
