@@ -204,9 +204,9 @@ class BopEvaluator:
            self.config.eval.softargmax_radius, self.config.eval.devices)
     if key not in self._shared:
       self._shared[key] = Network(self.config, params)
-    network = self._shared[key]
-    network.set_params(params)
-    return network
+    else:
+      self._shared[key].set_params(params)
+    return self._shared[key]
 
   def _scene(self, scene_id):
     if scene_id not in self._scenes:
