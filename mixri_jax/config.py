@@ -2,12 +2,15 @@
 
 Entry points take `--config configs/NAME.py[:arg]` and `--config.a.b=value` through config_flags; a library
 caller or a test gets the same locked ConfigDict from `load_config('configs/NAME.py[:arg]', {'a.b': value})`.
+Trained params run only under the model config they were trained with (`check_trained_model`).
 """
 import importlib.util
+import json
 import os
 import sys
 
 import ml_collections
+from absl import logging
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -34,3 +37,34 @@ def load_config(path: str, overrides: dict | None = None) -> ml_collections.Conf
       node = node[name]
     node[leaf] = value
   return config
+
+
+# Model fields that say how the network is computed, not what it computes: they may differ between the
+# training config and the test config. The soft-argmax readout and the iteration counts (their weights are
+# shared) are test-time choices: a difference is logged. Any other difference (query_position_encoding, a
+# switched-off module, ...) would evaluate another network with these weights, some of them silently: an error.
+MODEL_HOW_COMPUTED = ('dtype', 'kernels', 'attention', 'iterations', 'remat')
+MODEL_TEST_TIME = ('softargmax_temperature', 'softargmax_radius', 'mixer_iters', 'sap_iters', 'saf_iters',
+                   'marq_iters')
+
+
+def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source: str) -> None:
+  """Compares the model section the params were trained with (`trained`, as JSON, recorded in `source`) with
+  `model`, the one they are about to run under. ValueError naming `source` and the fields where they differ
+  in what the network computes; a logged warning for test-time choices that differ and for fields `source`
+  does not record (written before the field existed: its default is assumed)."""
+  wanted = json.loads(model.to_json_best_effort())
+  absent = sorted(name for name in wanted if name not in trained and name not in MODEL_HOW_COMPUTED)
+  differing = sorted(name for name in wanted if name in trained and trained[name] != wanted[name]
+                     and name not in MODEL_HOW_COMPUTED)
+  describe = lambda names: ', '.join(f'model.{n}={trained[n]!r} there, {wanted[n]!r} here' for n in names)
+  refused = [name for name in differing if name not in MODEL_TEST_TIME]
+  if refused:
+    raise ValueError(f'{source}: the params were trained with another config.model ({describe(refused)}); '
+                     'evaluate them with the config they were trained with')
+  if differing:
+    logging.warning('%s: test-time model settings differ from training: %s', source,
+                    describe(differing))
+  if absent:
+    logging.warning('%s does not record model.%s (trained before the field existed): assumed %s', source,
+                    ', model.'.join(absent), ', '.join(repr(wanted[n]) for n in absent))

@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 from flax import serialization
 
+from mixri_jax.config import check_trained_model
 from mixri_jax.evaluate.network import init_params, restore_params
 from mixri_jax.model import MixRI
 from mixri_jax.train.metrics import read_metrics
@@ -105,7 +106,8 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
   info = {'params': os.path.basename(out), 'sha256': _sha256(out),
           'num_params': int(sum(leaf.size for leaf in jax.tree.leaves(params))),
           'config': config_file, 'overrides': overrides, 'train_command': command, 'workdir': str(workdir),
-          'step': int(step), 'commit': _commit(), 'validation': validation_at(workdir, step)}
+          'step': int(step), 'commit': _commit(), 'validation': validation_at(workdir, step),
+          'model': json.loads(config.model.to_json_best_effort())}
   with open(info_path(out), 'w') as f:
     json.dump(info, f, indent=2)
     f.write('\n')
@@ -114,16 +116,19 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
 
 def load(path: str, config: ml_collections.ConfigDict):
   """The params pytree of `path`, checked against the model built from `config` (every name, shape and dtype)
-  and, where the JSON beside it records one, against its sha256. ValueError naming the file on a mismatch."""
+  and, where the JSON beside it records them, against its sha256 and the model config they were trained with
+  (config.check_trained_model). ValueError naming the file on a mismatch."""
   with open(path, 'rb') as f:
     data = f.read()
   info = info_path(path)
   if os.path.exists(info):
     with open(info) as f:
-      recorded = json.load(f).get('sha256')
-    if recorded and hashlib.sha256(data).hexdigest() != recorded:
+      recorded = json.load(f)
+    if recorded.get('sha256') and hashlib.sha256(data).hexdigest() != recorded['sha256']:
       raise ValueError(f'{path}: its sha256 differs from the one {os.path.basename(info)} records (a damaged or '
                        'replaced file)')
+    if 'model' in recorded:
+      check_trained_model(recorded['model'], config.model, info)
   try:
     params = serialization.msgpack_restore(data)
   except Exception as error:  # pylint: disable=broad-except  (msgpack raises its own types for bad bytes)

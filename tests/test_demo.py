@@ -4,6 +4,7 @@ shipped params without training, says in one line when there are none and trains
 different models train in different workdirs."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -64,6 +65,7 @@ def test_exported_params_load_back_with_their_provenance(workdir, exported):
   assert info['validation'] == {'step': 6, 'val_loss': 1.5}
   assert 'train.py --config configs/tiny.py' in info['train_command'] and info['params'] == 'tiny.msgpack'
   config = load_config(TINY)
+  assert info['model'] == json.loads(config.model.to_json_best_effort())
   expected = init_params(MixRI(config.model), config)
   assert info['num_params'] == sum(leaf.size for leaf in jax.tree.leaves(expected))
   loaded = pretrained.load(out, config)
@@ -73,9 +75,16 @@ def test_exported_params_load_back_with_their_provenance(workdir, exported):
 
 def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(exported, tmp_path):
   out, _ = exported
-  with pytest.raises(ValueError, match='do not fit config.model') as error:
+  with pytest.raises(ValueError, match=r'tiny.json: the params were trained with another config.model \(model.'
+                     r'query_position_encoding=True there, False here\)'):  # shapes alone cannot tell
+    pretrained.load(out, load_config(TINY, {'model.query_position_encoding': False}))
+  with pytest.raises(ValueError, match='trained with another config.model'):
     pretrained.load(out, load_config(TINY, {'model.dim': 16}))
-  assert str(error.value).startswith(out + ': ') and '\n' not in str(error.value)
+  alone = str(tmp_path / 'alone.msgpack')  # without the JSON beside it the params' shapes are checked
+  shutil.copy(out, alone)
+  with pytest.raises(ValueError, match='do not fit config.model') as error:
+    pretrained.load(alone, load_config(TINY, {'model.dim': 16}))
+  assert str(error.value).startswith(alone + ': ') and '\n' not in str(error.value)
   damaged = str(tmp_path / 'tiny.msgpack')
   data = bytearray(open(out, 'rb').read())
   data[len(data) // 2] ^= 0xFF

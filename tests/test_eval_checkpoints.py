@@ -2,6 +2,7 @@
 damaged newest one falling back to the one before it with a warning, as a resuming run does; the trainer's
 checksums are verified and nothing in the workdir is moved or removed."""
 import gc
+import json
 import logging
 import os
 import subprocess
@@ -122,3 +123,31 @@ def test_a_step_sweep_evaluates_each_checkpoint_in_one_process(model, config, tm
   assert [row['checkpoint_step'] for row in rows] == [3, 7] and all('AR' in row for row in rows)
   with pytest.raises(ValueError, match='not of type int'):
     sweep_lib.parse_sweeps(config, ['step=last'])
+
+
+def _recorded(workdir, config, **model):
+  """Writes WORKDIR/config.json as the trainer does, its model section changed by `model` (None: left out)."""
+  trained = load_config('configs/tiny.py', {f'model.{k}': v for k, v in model.items() if v is not None})
+  recorded = json.loads(trained.to_json_best_effort())
+  for name in (k for k, v in model.items() if v is None):
+    del recorded['model'][name]
+  with open(os.path.join(workdir, 'config.json'), 'w') as f:
+    json.dump(recorded, f)
+
+
+def test_params_run_only_under_the_model_config_they_were_trained_with(tmp_path, model, config, caplog):
+  workdir = _workdir(tmp_path, model, config)
+  _recorded(workdir, config, query_position_encoding=False)  # no param depends on it: shapes cannot tell
+  with pytest.raises(ValueError, match='config.json: the params were trained with another config.model '
+                     r'\(model.query_position_encoding=False there, True here\)') as error:
+    restore_params(model, config, workdir)
+  assert str(error.value).startswith(os.path.join(workdir, 'config.json')) and '\n' not in str(error.value)
+  _recorded(workdir, config, kernels='xla', remat=True)  # how it is computed: free to differ, nothing said
+  with caplog.at_level(logging.WARNING):
+    assert restore_params(model, config, workdir)[1] == 7
+  assert 'model.' not in caplog.text
+  _recorded(workdir, config, softargmax_radius=1.0, query_position_encoding=None)  # a test-time choice; an older run
+  with caplog.at_level(logging.WARNING):
+    assert restore_params(model, config, workdir)[1] == 7
+  assert f'model.softargmax_radius=1.0 there, {config.model.softargmax_radius!r} here' in caplog.text
+  assert 'does not record model.query_position_encoding' in caplog.text
