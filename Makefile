@@ -1,11 +1,15 @@
 # Two commands set everything up on a fresh machine: `make demo` and `make test`. `make test-fast` leaves out the
 # tests marked slow (tests/conftest.py): about a minute, for the edit-test loop. -rs prints why a test skipped.
+# Both run the test files on TEST_WORKERS processes (pytest-xdist; a file's tests stay together, sharing their
+# module fixtures); TEST_WORKERS=0 runs them in this process.
 # Both (re)build the virtual environment in .venv/ from the pinned dependencies first.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 .PHONY: venv test test-fast demo bench clean
 
@@ -23,10 +27,10 @@ $(TEST_STAMP): $(STAMP)
 venv: $(STAMP)
 
 test: $(TEST_STAMP)
-	$(PY) -m pytest tests -rs
+	$(PY) -m pytest tests -rs $(XDIST)
 
 test-fast: $(TEST_STAMP)
-	$(PY) -m pytest tests -rs -m 'not slow'
+	$(PY) -m pytest tests -rs -m 'not slow' $(XDIST)
 
 demo: $(STAMP)
 	$(PY) -m mixri_jax.demo
