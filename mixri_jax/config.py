@@ -63,8 +63,7 @@ def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source:
     raise ValueError(f'{source}: the params were trained with another config.model ({describe(refused)}); '
                      'evaluate them with the config they were trained with')
   if differing:
-    logging.warning('%s: test-time model settings differ from training: %s', source,
-                    describe(differing))
+    logging.warning('%s: test-time model settings differ from training: %s', source, describe(differing))
   if absent:
     logging.warning('%s does not record model.%s (trained before the field existed): assumed %s', source,
                     ', model.'.join(absent), ', '.join(repr(wanted[n]) for n in absent))

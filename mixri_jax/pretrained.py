@@ -26,6 +26,7 @@ from flax import serialization
 
 from mixri_jax.config import check_trained_model
 from mixri_jax.evaluate.network import init_params, restore_params
+from mixri_jax.files import load_json
 from mixri_jax.model import MixRI
 from mixri_jax.train.metrics import read_metrics
 
@@ -122,8 +123,7 @@ def load(path: str, config: ml_collections.ConfigDict):
     data = f.read()
   info = info_path(path)
   if os.path.exists(info):
-    with open(info) as f:
-      recorded = json.load(f)
+    recorded = load_json(info)
     if recorded.get('sha256') and hashlib.sha256(data).hexdigest() != recorded['sha256']:
       raise ValueError(f'{path}: its sha256 differs from the one {os.path.basename(info)} records (a damaged or '
                        'replaced file)')
