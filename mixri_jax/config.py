@@ -39,6 +39,22 @@ def load_config(path: str, overrides: dict | None = None) -> ml_collections.Conf
   return config
 
 
+ABSENT = '(absent)'  # the value `differences` gives a field one side does not have
+
+
+def differences(recorded: dict, config: ml_collections.ConfigDict) -> dict:
+  """{dotted field name: (value in `recorded`, value in `config`)} for every field where `recorded` (a config
+  as its JSON decodes) and `config` differ, ABSENT standing for a field one of them lacks (a missing field
+  and one set to None do not differ)."""
+  def flat(tree, prefix=''):
+    if not isinstance(tree, dict):
+      return {prefix[:-1]: tree}
+    return {name: value for key, child in tree.items() for name, value in flat(child, f'{prefix}{key}.').items()}
+  there, here = flat(recorded), flat(json.loads(config.to_json_best_effort()))
+  return {name: (there.get(name, ABSENT), here.get(name, ABSENT)) for name in sorted(set(there) | set(here))
+          if there.get(name) != here.get(name)}
+
+
 # Model fields that say how the network is computed, not what it computes: they may differ between the
 # training config and the test config. The soft-argmax readout and the iteration counts (their weights are
 # shared) are test-time choices: a difference is logged. Any other difference (query_position_encoding, a
@@ -53,11 +69,11 @@ def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source:
   `model`, the one they are about to run under. ValueError naming `source` and the fields where they differ
   in what the network computes; a logged warning for test-time choices that differ and for fields `source`
   does not record (written before the field existed: its default is assumed)."""
-  wanted = json.loads(model.to_json_best_effort())
-  absent = sorted(name for name in wanted if name not in trained and name not in MODEL_HOW_COMPUTED)
-  differing = sorted(name for name in wanted if name in trained and trained[name] != wanted[name]
-                     and name not in MODEL_HOW_COMPUTED)
-  describe = lambda names: ', '.join(f'model.{n}={trained[n]!r} there, {wanted[n]!r} here' for n in names)
+  found = {name: values for name, values in differences(trained, model).items()
+           if name not in MODEL_HOW_COMPUTED and values[1] is not ABSENT}  # a field since removed: nothing to run
+  absent = [name for name, (there, _) in found.items() if there is ABSENT]
+  differing = [name for name in found if name not in absent]
+  describe = lambda names: ', '.join(f'model.{n}={found[n][0]!r} there, {found[n][1]!r} here' for n in names)
   refused = [name for name in differing if name not in MODEL_TEST_TIME]
   if refused:
     raise ValueError(f'{source}: the params were trained with another config.model ({describe(refused)}); '
@@ -66,4 +82,4 @@ def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source:
     logging.warning('%s: test-time model settings differ from training: %s', source, describe(differing))
   if absent:
     logging.warning('%s does not record model.%s (trained before the field existed): assumed %s', source,
-                    ', model.'.join(absent), ', '.join(repr(wanted[n]) for n in absent))
+                    ', model.'.join(absent), ', '.join(repr(found[n][1]) for n in absent))

@@ -13,6 +13,7 @@ from etils import epath
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from mixri_jax.config import differences
 from mixri_jax.datasets.preparation import embedded
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
 from mixri_jax.model import MixRI
@@ -97,15 +98,6 @@ class ConfigMismatch(ValueError):
   """A resumed run's config differs from its workdir's config.json in a field that must not change."""
 
 
-def _flatten(tree, prefix=''):
-  if not isinstance(tree, dict):
-    return {prefix[:-1]: tree}
-  flat = {}
-  for key, value in tree.items():
-    flat.update(_flatten(value, f'{prefix}{key}.'))
-  return flat
-
-
 def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
   """Raises ConfigMismatch, naming the fields, if WORKDIR has checkpoints and its config.json differs from
   `config` in a field outside RESUME_MAY_CHANGE; logs the fields that differ and may. Writes nothing."""
@@ -114,16 +106,14 @@ def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
   if not (saved_path.exists() and directory.exists() and any(p.name.isdigit() for p in directory.iterdir())):
     return
   try:
-    saved = _flatten(json.loads(saved_path.read_text()))
+    saved = json.loads(saved_path.read_text())
   except ValueError as error:
     raise ConfigMismatch(f'{saved_path}: unreadable ({error}); the checkpoints beside it cannot be matched '
                          'to a config') from None
-  wanted = _flatten(json.loads(config.to_json_best_effort()))
-  differing = [name for name in sorted(set(saved) | set(wanted)) if saved.get(name) != wanted.get(name)]
+  differing = differences(saved, config)
   allowed = [n for n in differing if any(n == f or n.startswith(f + '.') for f in RESUME_MAY_CHANGE)]
   refused = [n for n in differing if n not in allowed]
-  describe = lambda names: '; '.join(f'{n}={saved.get(n, "(absent)")!r} there, {wanted.get(n, "(absent)")!r} '
-                                     'now' for n in names)
+  describe = lambda names: '; '.join(f'{n}={differing[n][0]!r} there, {differing[n][1]!r} now' for n in names)
   if refused:
     raise ConfigMismatch(f'{saved_path}: the checkpoints in {directory} were trained with another config '
                          f'({describe(refused)}); resume with the same config, or start a new --workdir')
