@@ -22,6 +22,7 @@ from mixri_jax.evaluate import error_report  # noqa: E402
 _OUT = flags.DEFINE_string('out', None, 'The png to write.', required=True)
 _LABELS = flags.DEFINE_list('labels', None, 'One label per file, in order; default the files\' folder names.')
 _MAX_PCT = flags.DEFINE_float('max_pct', 50.0, 'Right end of the % of diameter axes.')
+_MAX_REPROJ = flags.DEFINE_float('max_reproj', 64.0, 'Right end of the reprojection error axis, crop px.')
 
 
 def label_of(path: str) -> str:
@@ -41,7 +42,7 @@ def cdf(axis, values: np.ndarray, total: int, label: str) -> None:
   axis.step(np.concatenate([[0.0], values]), np.arange(len(values) + 1) / max(total, 1), where='post', label=label)
 
 
-def draw(path: str, runs: list[tuple[str, list[dict]]], max_pct: float = 50.0) -> None:
+def draw(path: str, runs: list[tuple[str, list[dict]]], max_pct: float = 50.0, max_reproj: float = 64.0) -> None:
   """One row of four panels for the (label, records) runs, written to `path`."""
   figure, axes = plt.subplots(1, 4, figsize=(19, 4))
   bins = np.linspace(0.0, max_pct, 41)
@@ -58,7 +59,7 @@ def draw(path: str, runs: list[tuple[str, list[dict]]], max_pct: float = 50.0) -
   axes[1].set(xlim=(0, max_pct), xlabel='xy error (% of diameter)', title='image-plane translation error, CDF')
   axes[2].set(xlabel=f'|depth error| (% of diameter, clipped at {max_pct:g})', ylabel='detections',
               title='depth error, histogram')
-  axes[3].set(xlim=(0, None), xlabel='mean reprojection error of the inliers (crop px)',
+  axes[3].set(xlim=(0, max_reproj), xlabel='mean reprojection error of the inliers (crop px)',
               title='inlier reprojection error, CDF')
   for axis in axes:
     axis.grid(alpha=0.3)
@@ -80,7 +81,7 @@ def main(argv):
   for label, records in runs:
     print(label)
     print(error_report.format_summary(error_report.summarise(records)))
-  draw(_OUT.value, runs, _MAX_PCT.value)
+  draw(_OUT.value, runs, _MAX_PCT.value, _MAX_REPROJ.value)
   print(_OUT.value)
 
 
