@@ -143,6 +143,8 @@ def get_config(arg=None):
   c.eval.devices = 0                      # local devices the batches are split over; 0 = all
   c.eval.depth_check = 0.0                # 0 = off (the paper). > 0: a PnP pose whose distance is off the box's by
                                           # more than a factor 1 + this is moved along its ray to it (a deviation)
+  c.eval.pnp_refine = 'none'              # 'none' (the paper) | 'lm': Levenberg-Marquardt on RANSAC's inliers
+                                          # after the SQPnP refit (a deviation)
   c.eval.pnp_threads = 0                  # host threads solving PnP while the devices compute; 0 = one per core
   c.eval.cache_reference_features = False # True: encode each object's references once and keep them (memory
                                           # for time); False: every detection encodes them again, as the paper

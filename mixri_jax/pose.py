@@ -3,7 +3,9 @@
 Points whose predicted occlusion probability sigmoid(occ_logit) exceeds tau_occ are dropped; the rest go to
 cv2.solvePnPRansac with cv2.SOLVEPNP_SQPNP (minimal samples, then a refit on the inliers) in the crop camera
 K' = M K, so the pose is directly the pose in the original camera. Too few points or a failed solve give None:
-the caller counts and skips that detection.
+the caller counts and skips that detection. `refine='lm'` (a deviation from the paper, off in its config)
+then minimises the inliers' reprojection error with Levenberg-Marquardt from that pose: SQPnP's refit
+minimises an object-space error, whose minimum can sit far from the pose that fits the inliers in the image.
 """
 from typing import NamedTuple
 
@@ -22,14 +24,18 @@ class PoseResult(NamedTuple):
   inliers: np.ndarray | None = None
 
 
+REFINEMENTS = ('none', 'lm')
+
+
 def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float = 8.0, iters: int = 200,
-               min_points: int = 6, confidence: float = 0.999, seed: int = 0):
+               min_points: int = 6, confidence: float = 0.999, seed: int = 0, refine: str = 'none'):
   """RANSAC + SQPnP on the visible matches.
 
   points: [N, 3] p_k, object frame, metres; uv: [N, 2] u_{0,k}, pixels of the camera K (crop pixels with K');
   occ_prob: [N] sigmoid(occ_logit), a point is used where occ_prob <= tau_occ (tau_occ = 1 keeps all);
   K: [3, 3]; reproj_px: RANSAC inlier threshold, pixels; iters: RANSAC iterations; min_points: fewest usable
-  points (never below 4, which OpenCV's RANSAC requires); seed: OpenCV's RNG, so a solve is reproducible.
+  points (never below 4, which OpenCV's RANSAC requires); seed: OpenCV's RNG, so a solve is reproducible;
+  refine: 'none' (the paper's RANSAC + SQPnP) or 'lm' (then Levenberg-Marquardt on RANSAC's inliers).
   Returns PoseResult, or None when fewer than min_points are usable, the solve fails, or the pose puts the
   object behind the camera. Never raises for such a detection.
   """
@@ -49,6 +55,17 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
     return None
   if not ok or inliers is None or len(inliers) == 0 or not np.isfinite(tvec).all():
     return None
+  if refine == 'lm':
+    used = np.asarray(inliers).reshape(-1)
+    try:
+      rvec, tvec = cv2.solvePnPRefineLM(object_points[used], image_points[used], np.asarray(K, np.float64),
+                                        None, rvec, tvec)
+    except cv2.error:
+      return None
+    if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+      return None
+  elif refine != 'none':
+    raise ValueError(f'refine: {refine!r} is not one of {REFINEMENTS}')
   T = np.eye(4)
   T[:3, :3] = cv2.Rodrigues(rvec)[0]
   T[:3, 3] = tvec.reshape(3)

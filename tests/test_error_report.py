@@ -15,7 +15,7 @@ from eval_bop_dataset import small_bop_dataset
 from mixri_jax.config import load_config
 from mixri_jax.evaluate import error_report
 from mixri_jax.evaluate import sweep as sweep_lib
-from mixri_jax.evaluate.run import evaluate, format_scores
+from mixri_jax.evaluate.run import check_config, evaluate, format_scores
 from mixri_jax.pose import solve_pose
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -192,3 +192,23 @@ def test_a_noise_sweep_carries_the_error_summary_and_the_picture_compares_its_se
                           env={**os.environ, 'PYTHONPATH': ROOT})
   assert result.returncode == 0, result.stderr[-2000:]
   assert 'eval.oracle_noise_px=8.0' in result.stdout and os.path.getsize(picture) > 10_000
+
+
+def test_lm_refinement_fits_the_oracle_poses_closer_to_their_noisy_inliers(dataset, tmp_path):
+  """eval.pnp_refine='lm' reaches pose.solve_pose from the config: the same RANSAC inliers, and their mean
+  reprojection error lower on the whole than under the SQPnP refit."""
+  records = {}
+  for refine in ('none', 'lm'):
+    output = str(tmp_path / refine / 'oracle_synth-test.csv')
+    scores = evaluate(_oracle(**{'eval.oracle_noise_px': 4.0, 'eval.pnp_refine': refine}), '', dataset, 'gt',
+                      output, progress=False)
+    records[refine] = [r for r in error_report.read_records(scores['errors_file']) if r['kind'] == 'ok']
+  assert len(records['lm']) == len(records['none']) > 0
+  pairs = [(a['reproj_px'], b['reproj_px']) for a, b in zip(records['none'], records['lm'])]
+  assert all(a['num_inliers'] == b['num_inliers'] for a, b in zip(records['none'], records['lm']))
+  assert sum(after for _, after in pairs) < sum(before for before, _ in pairs)
+
+
+def test_an_unknown_pnp_refinement_stops_before_any_work():
+  with pytest.raises(ValueError, match="eval.pnp_refine: 'gauss'"):
+    check_config(_oracle(**{'eval.pnp_refine': 'gauss'}))

@@ -1,5 +1,6 @@
 """RANSAC + SQPnP (docs/PROTOCOL.md, "Pose"): exact matches recover the pose, noise and outliers stay close, bad input gives None."""
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from mixri_jax.pose import solve_pose
@@ -63,3 +64,30 @@ def test_failures_return_none():
   nan_uv = uv.copy()
   nan_uv[:] = np.nan
   assert solve_pose(points, nan_uv, np.zeros(len(points)), K_CROP) is None
+
+
+def _rms_reprojection(T, points, uv):
+  cam = points @ T[:3, :3].T + T[:3, 3]
+  return np.sqrt(np.mean(np.sum((cam[:, :2] / cam[:, 2:] * K_CROP[0, 0] + K_CROP[:2, 2] - uv) ** 2, axis=1)))
+
+
+def test_lm_refinement_lowers_the_inliers_reprojection_error():
+  """refine='lm' starts from the SQPnP refit on the same inliers and minimises their image error, which
+  SQPnP's object-space error does not: with noisy matches their RMS image error drops, the inliers stay."""
+  points, uv, T, rng = _scene()
+  noisy = uv + rng.normal(0, 6.0, uv.shape)
+  noisy[:40] = rng.uniform(0, 224, (40, 2))
+  plain = solve_pose(points, noisy, np.zeros(len(points)), K_CROP, reproj_px=16.0)
+  refined = solve_pose(points, noisy, np.zeros(len(points)), K_CROP, reproj_px=16.0, refine='lm')
+  np.testing.assert_array_equal(refined.inliers, plain.inliers)
+  used = plain.inliers
+  before = _rms_reprojection(plain.T_m2c, points[used], noisy[used])
+  after = _rms_reprojection(refined.T_m2c, points[used], noisy[used])
+  assert after < before - 1e-3
+  assert _errors(refined.T_m2c, T)[0] < 0.05
+
+
+def test_unknown_refinement_is_an_error():
+  points, uv, _, _ = _scene()
+  with pytest.raises(ValueError, match="refine: 'gn'"):
+    solve_pose(points, uv, np.zeros(len(points)), K_CROP, refine='gn')

@@ -114,7 +114,8 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
   The CSV score (config.eval.score, checked by run.check_config) is the detection score x the RANSAC inlier
   ratio ('det_x_inliers') or the detection score alone ('det'); a detection without a pose scores 0. With
   config.eval.depth_check > 0 (a deviation from the paper, off in its config), a pose whose distance disagrees
-  with the detection box's (`box_distance`, from `objects`) is moved to it (`check_depth`).
+  with the detection box's (`box_distance`, from `objects`) is moved to it (`check_depth`). config.eval.pnp_refine
+  = 'lm' (a deviation, off in the paper's config) refines each pose on its inliers (`pose.solve_pose`).
   """
   c = config.eval
   if c.depth_check > 0 and objects is None:
@@ -123,7 +124,7 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
   def solve(refs, uv, occ_prob, d, crop, seed):
     solved = pose.solve_pose(refs.points, uv, occ_prob, crop.K_crop, tau_occ=c.tau_occ,
                              reproj_px=c.ransac_reproj_px, iters=c.ransac_iters, min_points=c.min_points,
-                             seed=seed)
+                             seed=seed, refine=c.pnp_refine)
     if solved is None:
       return Estimate(None, 0.0, refs, uv, occ_prob)
     ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0

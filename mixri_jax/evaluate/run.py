@@ -25,7 +25,7 @@ import numpy as np
 from absl import logging
 from tqdm import tqdm
 
-from mixri_jax import vis
+from mixri_jax import pose, vis
 from mixri_jax.bop import csv_io
 from mixri_jax.bop.score import score_results
 from mixri_jax.datasets.formats import bop
@@ -57,6 +57,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     raise ValueError(f"eval.fps_per_query draws FPS references per detection; eval.references is {c.references!r}")
   if c.score not in ('det_x_inliers', 'det'):
     raise ValueError(f"eval.score: {c.score!r} is not one of 'det_x_inliers', 'det'")
+  if c.pnp_refine not in pose.REFINEMENTS:
+    raise ValueError(f'eval.pnp_refine: {c.pnp_refine!r} is not one of {pose.REFINEMENTS}')
   if c.pnp_threads < 0:
     raise ValueError(f'eval.pnp_threads: {c.pnp_threads} is negative (0 = one per core)')
 
