@@ -5,7 +5,8 @@
 # the test scans' BOP set; the embedded set, seed 0). The development figures are the ones to choose on; the
 # test figures are for reporting. MODEL_FLAGS are the arm's model overrides, as it was trained with them.
 # OUT/{val_scans,val_gen}.json hold the development AR, OUT/{scans,embedded}.txt the test sweeps.
-#   VAL_SCANS=DIR TEST_SCANS=DIR bash bench/ablation_mix.sh runs/cpu_mix_nosap results/nosap --config.model.use_sap=False
+#   VAL_SCANS=DIR TEST_SCANS=DIR bash bench/ablation_mix.sh runs/cpu_mix_nosap results/nosap \
+#     --config.model.use_sap=False
 set -euo pipefail
 WORKDIR=$1
 OUT=$2

@@ -38,6 +38,6 @@ def get_config(arg=None):
   c.keep_checkpoints = 24                 # all of them: the learning curve and the Table 4 budgets use them
   c.eval_every = 200
   c.eval.num_refs = 8
-  c.eval.num_points = 480                 # N at test time, chosen on the development sets (RESULTS.md); training uses 120
+  c.eval.num_points = 480                 # N at test time, chosen on the development sets (RESULTS.md); training: 120
   c.eval.ransac_reproj_px = 16.0          # chosen on a held-out BOP set of other objects (bench/tune_cpu.sh)
   return c
