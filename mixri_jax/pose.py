@@ -39,6 +39,8 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
   Returns PoseResult, or None when fewer than min_points are usable, the solve fails, or the pose puts the
   object behind the camera. Never raises for such a detection.
   """
+  if refine not in REFINEMENTS:
+    raise ValueError(f'refine: {refine!r} is not one of {REFINEMENTS}')
   points = np.asarray(points, np.float64).reshape(-1, 3)
   uv = np.asarray(uv, np.float64).reshape(-1, 2)
   use = (np.asarray(occ_prob, np.float64).reshape(-1) <= tau_occ)
@@ -64,8 +66,6 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
       return None
     if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
       return None
-  elif refine != 'none':
-    raise ValueError(f'refine: {refine!r} is not one of {REFINEMENTS}')
   T = np.eye(4)
   T[:3, :3] = cv2.Rodrigues(rvec)[0]
   T[:3, 3] = tvec.reshape(3)

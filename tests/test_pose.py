@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from mixri_jax.evaluate.error_report import reprojection_errors_px
 from mixri_jax.pose import solve_pose
 
 # A 224-pixel crop camera K' of a detection (focal length of a 640 x 480 camera, scaled).
@@ -67,8 +68,7 @@ def test_failures_return_none():
 
 
 def _rms_reprojection(T, points, uv):
-  cam = points @ T[:3, :3].T + T[:3, 3]
-  return np.sqrt(np.mean(np.sum((cam[:, :2] / cam[:, 2:] * K_CROP[0, 0] + K_CROP[:2, 2] - uv) ** 2, axis=1)))
+  return np.sqrt(np.mean(reprojection_errors_px(points, uv, T, K_CROP) ** 2))
 
 
 def test_lm_refinement_lowers_the_inliers_reprojection_error():
