@@ -1,6 +1,7 @@
 """Trains MixRI: `python train.py --config configs/NAME.py --workdir DIR [--config.field=value ...]`.
 
 Started again with the same workdir, a run resumes from its newest checkpoint. With
+--config.init_params=PATH.msgpack (exported by mixri_jax.pretrained) a new run starts from those parameters. With
 --config.evals.dataset_dir=BOP_DIR, AR on that BOP set goes into metrics.jsonl at every eval_every step. Several processes: see
 docs/TRAINING.md.
 """
@@ -10,7 +11,7 @@ import os
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mixri_jax import user_errors
+from mixri_jax import pretrained, user_errors
 from mixri_jax.evaluate.run import training_evaluation
 from mixri_jax.train.loop import train_and_evaluate
 
@@ -31,7 +32,11 @@ def main(argv):
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   logging.get_absl_handler().addFilter(_quiet_orbax)
   # The BOP evaluation of config.evals (none by default) checks its inputs before training starts.
-  train_and_evaluate(_CONFIG.value, _WORKDIR.value, on_eval=training_evaluation(_CONFIG.value, _WORKDIR.value))
+  config = _CONFIG.value
+  # A fine-tune's starting params, checked against config.model before anything is written.
+  init_params = pretrained.load(config.init_params, config) if config.init_params else None
+  train_and_evaluate(config, _WORKDIR.value, on_eval=training_evaluation(config, _WORKDIR.value),
+                     init_params=init_params)
 
 
 if __name__ == '__main__':

@@ -104,13 +104,13 @@ def get_config(arg=None):
   c.optim.schedule = 'constant'           # after warm-up: 'constant' | 'cosine' | 'linear'
   c.optim.grad_clip_norm = 0.0            # 0 disables clipping
 
+  c.init_params = ''                      # a params file (mixri_jax.pretrained) a new run starts from: a fine-tune
   c.batch_size = 32                       # global batch: 8 per device on the paper's 4 GPUs
   c.total_steps = 600_000
   c.train_minutes = 0.0                   # > 0: stop (and save) after this much training; rerun to continue
   c.stop_at_step = 0                      # > 0: stop (and save) at this step, the schedule still total_steps'
   c.deterministic_gpu = False             # XLA's deterministic GPU reductions: bitwise resume on GPUs (slower)
   c.log_every = 100
-  c.tensorboard = False                   # also TensorBoard events in the workdir (needs tensorboardX)
   c.tensorboard = False                   # also TensorBoard events in the workdir (needs tensorboardX)
   c.checkpoint_every = 5000
   c.keep_checkpoints = 3

@@ -147,3 +147,22 @@ def test_a_run_stopped_at_a_step_is_the_start_of_the_long_run(reference, cache, 
   log = _train(workdir, cache, f'--config.stop_at_step={STEPS - 1}')
   assert 'stop_at_step' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', str(STEPS - 1)))
   assert _losses(workdir) == reference[1][:STEPS - 1]
+
+
+def test_a_run_fine_tuned_from_exported_params_starts_from_them(reference, cache, tmp_path):
+  params = str(tmp_path / 'tiny.msgpack')
+  done = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', FLAGS[1], f'--workdir={reference[0]}',
+                         f'--out={params}'], env=_env(cache), cwd=ROOT, capture_output=True, text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-3000:]
+  workdir = str(tmp_path / 'run')
+  _train(workdir, cache, *SHORT, f'--config.init_params={params}')
+  # The same batches as the reference's first 5 steps, seen by the reference's trained parameters: lower losses.
+  losses = _losses(workdir)
+  assert len(losses) == 5 and np.mean(losses) < 0.98 * np.mean(reference[1][:5]), (losses, reference[1][:5])
+  # Parameters of another network are refused in one line naming the file, before the run writes anything.
+  other = os.path.join(ROOT, 'pretrained', 'cpu.msgpack')
+  refused = subprocess.run(_command(str(tmp_path / 'other'), *SHORT, f'--config.init_params={other}'),
+                           env=_env(cache), cwd=ROOT, capture_output=True, text=True, timeout=600)
+  last = refused.stderr.strip().splitlines()[-1]  # names the params file or the provenance JSON beside it
+  assert refused.returncode != 0 and os.path.splitext(other)[0] in last and 'config.model' in last, last
+  assert not os.path.exists(str(tmp_path / 'other' / 'checkpoints'))

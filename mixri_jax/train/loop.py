@@ -69,13 +69,14 @@ def _abstract_state(mesh, init, seed):
                       jax.eval_shape(init, jax.random.PRNGKey(seed)))
 
 
-def _start(config, manager, init, abstract) -> tuple[TrainState, int, IteratorState]:
+def _start(config, manager, init, abstract, init_params=None) -> tuple[TrainState, int, IteratorState]:
   """The run's state, next batch index and data iterator state: from the newest verified checkpoint, else
-  freshly initialised (the iterator state's `state` is None where there is none to restore)."""
+  initialised, with `init_params` where given (the iterator state's `state` is None where there is none to
+  restore)."""
   iterator = IteratorState()
   restored = checkpoints.restore_latest(manager, abstract, iterator)
   if restored is None:
-    return init(jax.random.PRNGKey(config.seed)), 0, iterator
+    return init(jax.random.PRNGKey(config.seed), init_params), 0, iterator
   logging.info('resuming from step %d', int(restored[0].step))
   return (*restored, iterator)
 
@@ -121,7 +122,8 @@ def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
     logging.warning('resuming with changed settings: %s', describe(allowed))
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, on_eval=None) -> TrainState:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, on_eval=None,
+                       init_params=None) -> TrainState:
   """Trains MixRI for `config.total_steps` steps of `config.batch_size` global samples; returns the last state.
 
   Writes WORKDIR/config.json, WORKDIR/metrics.jsonl (a record every `log_every` steps and at the end, with the
@@ -138,6 +140,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, on_eval=
   on_eval(params, step) -> dict, where given, runs at every `eval_every` step on process 0 and its scalars go
   into that step's metrics record (train.py passes the BOP evaluation of `config.evals`; training does not
   import evaluation).
+  init_params, where given, replaces the fresh parameters of a run that starts at step 0 (a fine-tune: train.py
+  passes those of `config.init_params`); a resumed run restores its own.
   """
   distributed.initialize(config.distributed)
   mesh = distributed.data_mesh()
@@ -163,7 +167,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str, on_eval=
     abstract = _abstract_state(mesh, init, config.seed)
     manager = checkpoints.make_manager(workdir, config.keep_checkpoints)
     try:
-      state, next_batch, iterator = _start(config, manager, init, abstract)
+      state, next_batch, iterator = _start(config, manager, init, abstract, init_params)
       if is_main:  # only once the config is known to fit the checkpoints
         (workdir / 'config.json').write_text(config.to_json_best_effort(indent=2))
       return _train(config, workdir, mesh, manager, abstract, state, next_batch, iterator, loss_fn, optimizer,

@@ -24,9 +24,11 @@ class TrainState(NamedTuple):
 
 
 def init_train_state(model, optimizer: optax.GradientTransformation, config: ml_collections.ConfigDict,
-                     rng: jax.Array) -> TrainState:
-  """Step 0 of a run seeded by `rng` (uint32 [2]): fresh parameters, a fresh optimiser state, the base key."""
+                     rng: jax.Array, params: Any = None) -> TrainState:
+  """Step 0 of a run seeded by `rng` (uint32 [2]): fresh parameters (or `params`, a fine-tune's start), a fresh
+  optimiser state, the base key."""
   params_rng, step_rng = jax.random.split(rng)
-  params = model.init({'params': params_rng}, *zero_model_inputs(config))['params']
+  if params is None:
+    params = model.init({'params': params_rng}, *zero_model_inputs(config))['params']
   return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params),
                     rng=step_rng)
