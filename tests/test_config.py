@@ -23,6 +23,18 @@ def test_every_config_loads_locked(path):
 def test_a_config_that_needs_a_folder_says_so():
   with pytest.raises(ValueError, match='configs/cpu_mix.py:FOLDER'):
     load_config('configs/cpu_mix.py')
+  with pytest.raises(ValueError, match='configs/cpu_mix.py:FOLDER'):
+    load_config('configs/mixri_plus.py:cpu_mix')
+
+
+def test_mixri_plus_takes_each_scale_and_the_mixed_recipe_with_its_folder():
+  plus, mix = load_config('configs/mixri_plus.py:cpu_mix:a/folder'), load_config('configs/cpu_mix.py:a/folder')
+  assert (plus.num_refs, plus.eval.num_refs, plus.data.references, plus.eval.references) == (4, 4, 'nearest',
+                                                                                            'retrieval')
+  assert plus.data.scan_dir == 'a/folder' and plus.data.to_dict() == {**mix.data.to_dict(), 'references': 'nearest'}
+  assert load_config('configs/mixri_plus.py:cpu').image_size == load_config('configs/cpu.py').image_size
+  with pytest.raises(ValueError, match='unknown scale'):
+    load_config('configs/mixri_plus.py:huge')
 
 
 def test_override_and_misspelt_override():
