@@ -5,6 +5,8 @@
 # the test scans' BOP set; the embedded set, seed 0). The development figures are the ones to choose on; the
 # test figures are for reporting. MODEL_FLAGS are the arm's model overrides, as it was trained with them.
 # OUT/{val_scans,val_gen}.json hold the development AR, OUT/{scans,embedded}.txt the test sweeps.
+# CONFIG (configs/cpu.py), DEV_REFS (12) and TEST_REFS (8,12,24) change the evaluation config and the S values,
+# for MixRI+ (CONFIG=configs/mixri_plus.py:cpu DEV_REFS=4 TEST_REFS=4).
 #   VAL_SCANS=DIR TEST_SCANS=DIR bash bench/ablation_mix.sh runs/cpu_mix_nosap results/nosap \
 #     --config.model.use_sap=False
 set -euo pipefail
@@ -13,6 +15,9 @@ OUT=$2
 shift 2
 MODEL_FLAGS=("$@")
 PY=${PY:-.venv/bin/python}
+CONFIG=${CONFIG:-configs/cpu.py}
+DEV_REFS=${DEV_REFS:-12}
+TEST_REFS=${TEST_REFS:-8,12,24}
 : "${VAL_SCANS:?the validation scans BOP set (make_synthetic.py --kind bop --meshes ... --seed 1)}"
 : "${TEST_SCANS:?the test scans BOP set (make_synthetic.py --kind bop --meshes ... --mesh_split test)}"
 source "$(dirname "$0")/bop_set.sh"
@@ -25,13 +30,13 @@ mkdir -p "$OUT"
 
 score() {  # NAME DSNAME (the BOP dataset name in the CSV's) DATASET DETECTIONS [eval.py flags...]
   local name=$1 dsname=$2 dataset=$3 detections=$4; shift 4
-  $PY eval.py --config configs/cpu.py --workdir "$WORKDIR" "${MODEL_FLAGS[@]}" --dataset_dir "$dataset" \
+  $PY eval.py --config "$CONFIG" --workdir "$WORKDIR" "${MODEL_FLAGS[@]}" --dataset_dir "$dataset" \
     --detections "$detections" --output "$OUT/$name/mixri_${dsname}-test.csv" "$@" 2>"$OUT/$name.log"
 }
 
-score val_scans scans "$VAL_SCANS" gt --config.eval.num_refs=12 | tail -n 1 >"$OUT/val_scans.json"
-score val_gen synth "$GEN_VAL" gt --config.eval.num_refs=12 | tail -n 1 >"$OUT/val_gen.json"
+score val_scans scans "$VAL_SCANS" gt --config.eval.num_refs="$DEV_REFS" | tail -n 1 >"$OUT/val_scans.json"
+score val_gen synth "$GEN_VAL" gt --config.eval.num_refs="$DEV_REFS" | tail -n 1 >"$OUT/val_gen.json"
 score scans scans "$TEST_SCANS" "$TEST_SCANS/detections_cnos.json" --config.eval.cache_reference_features=True \
-  --sweep eval.num_refs=8,12,24 >"$OUT/scans.txt"
+  --sweep eval.num_refs="$TEST_REFS" >"$OUT/scans.txt"
 score embedded synth "$GEN_TEST" "$GEN_TEST_DETECTIONS" --config.eval.cache_reference_features=True \
-  --sweep eval.num_refs=8,12,24 >"$OUT/embedded.txt"
+  --sweep eval.num_refs="$TEST_REFS" >"$OUT/embedded.txt"
