@@ -54,6 +54,10 @@ def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str
     run_config = config.copy_and_resolve_references()
     run_config.unlock()
     run_config.eval.update(overrides)
+    if run_config.eval.references != 'fps':  # MixRI+: its references come from the bank, the baseline's too
+      label = {'mixri': 'MixRI+', 'retrieval': 'retrieval among the bank'}.get(name, label)
+      if name == 'retrieval':
+        run_config.eval.retrieval_among = 'bank'
     evaluator = BopEvaluator(run_config, dataset_dir, detections, progress=progress, shared=shared)
     vis_dir = os.path.join(out, f'vis-{name}') if name == 'mixri' else None
     output = os.path.join(out, f'{name}_synth-test.csv')

@@ -2,6 +2,7 @@
 checkpoint load back only into the model they fit, a damaged file is one line naming it; the demo evaluates
 shipped params without training, says in one line when there are none and trains instead, and demos of
 different models train in different workdirs."""
+import glob
 import json
 import os
 import shutil
@@ -158,3 +159,13 @@ def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path):
                            '--workdir', str(tmp_path / 'none'), '--out', out],
                           cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
   assert result.returncode == 1 and result.stderr.strip().splitlines()[-1].startswith('mixri_jax.pretrained: ')
+
+
+@pytest.mark.parametrize('path', sorted(glob.glob(os.path.join(pretrained.DIRECTORY, '*.msgpack'))))
+def test_every_shipped_params_file_loads_under_the_config_it_is_named_for(path):
+  base, _, arg = os.path.splitext(os.path.basename(path))[0].partition('-')  # 'mixri_plus-cpu'
+  config_file = os.path.join('configs', base + '.py') + (f':{arg}' if arg else '')
+  assert pretrained.default_path(config_file) == path
+  params = pretrained.load(path, load_config(config_file))  # its sha256, its recorded model, every leaf
+  with open(pretrained.info_path(path)) as f:
+    assert sum(leaf.size for leaf in jax.tree.leaves(params)) == json.load(f)['num_params']

@@ -35,3 +35,10 @@ def test_fps_per_query_draws_a_set_per_detection_and_the_fixed_mode_one_per_obje
 def test_fps_per_query_needs_fps_references():
   with pytest.raises(ValueError, match='eval.fps_per_query'):
     check_config(load_config('configs/mixri_plus.py:tiny', {'eval.fps_per_query': True}))
+
+
+def test_retrieval_among_the_references_needs_fps_references():
+  plus = {'eval.method': 'retrieval'}
+  with pytest.raises(ValueError, match="eval.retrieval_among='bank'"):
+    check_config(load_config('configs/mixri_plus.py:tiny', plus))
+  check_config(load_config('configs/mixri_plus.py:tiny', {**plus, 'eval.retrieval_among': 'bank'}))

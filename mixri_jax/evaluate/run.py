@@ -53,6 +53,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
                      f'{1 + c.retrieval_neighbours} references, but eval.num_refs is {c.num_refs}')
   if c.retrieval_among not in ('references', 'bank'):
     raise ValueError(f"eval.retrieval_among: {c.retrieval_among!r} is not one of 'references', 'bank'")
+  if c.method == 'retrieval' and c.retrieval_among == 'references' and c.references != 'fps':
+    raise ValueError(f"eval.method='retrieval' among the references needs eval.references='fps' (it is "
+                     f"{c.references!r}); retrieval with retrieved references is eval.retrieval_among='bank'")
   if c.fps_per_query and c.references != 'fps':
     raise ValueError(f"eval.fps_per_query draws FPS references per detection; eval.references is {c.references!r}")
   if c.score not in ('det_x_inliers', 'det'):
