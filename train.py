@@ -13,6 +13,7 @@ from ml_collections import config_flags
 
 from mixri_jax import pretrained, user_errors
 from mixri_jax.evaluate.run import training_evaluation
+from mixri_jax.train import distributed
 from mixri_jax.train.loop import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
@@ -33,6 +34,7 @@ def main(argv):
   logging.get_absl_handler().addFilter(_quiet_orbax)
   # The BOP evaluation of config.evals (none by default) checks its inputs before training starts.
   config = _CONFIG.value
+  distributed.initialize(config.distributed)  # before anything touches a JAX backend, as loading params does
   # A fine-tune's starting params, checked against config.model before anything is written.
   init_params = pretrained.load(config.init_params, config) if config.init_params else None
   train_and_evaluate(config, _WORKDIR.value, on_eval=training_evaluation(config, _WORKDIR.value),

@@ -89,17 +89,22 @@ def test_four_devices_give_the_losses_of_one(reference, cache, tmp_path):
   np.testing.assert_allclose(_losses(str(tmp_path)), reference[1][:5], rtol=1e-5)
 
 
-def test_two_processes_give_the_losses_of_one(reference, cache, tmp_path):
+def _train_two_processes(workdir, cache, *extra):
+  """Runs train.py as two processes of one job, to the end."""
   with socket.socket() as s:  # a free port for the coordinator
     s.bind(('localhost', 0))
     port = s.getsockname()[1]
-  workers = [subprocess.Popen(_command(str(tmp_path), *SHORT, f'--config.distributed.coordinator_address=localhost:'
+  workers = [subprocess.Popen(_command(workdir, *extra, f'--config.distributed.coordinator_address=localhost:'
                                        f'{port}', '--config.distributed.num_processes=2',
                                        f'--config.distributed.process_id={i}'),
                               env=_env(cache), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]
   errors = [worker.communicate(timeout=600)[1] for worker in workers]
   assert [worker.returncode for worker in workers] == [0, 0], errors[0][-3000:] + errors[1][-3000:]
+
+
+def test_two_processes_give_the_losses_of_one(reference, cache, tmp_path):
+  _train_two_processes(str(tmp_path), cache, *SHORT)
   np.testing.assert_allclose(_losses(str(tmp_path)), reference[1][:5], rtol=1e-5)
 
 
@@ -159,6 +164,9 @@ def test_a_run_fine_tuned_from_exported_params_starts_from_them(reference, cache
   # The same batches as the reference's first 5 steps, seen by the reference's trained parameters: lower losses.
   losses = _losses(workdir)
   assert len(losses) == 5 and np.mean(losses) < 0.98 * np.mean(reference[1][:5]), (losses, reference[1][:5])
+  # Two processes load the file too (after joining the job: loading touches the JAX backend) and agree.
+  _train_two_processes(str(tmp_path / 'two'), cache, *SHORT, f'--config.init_params={params}')
+  np.testing.assert_allclose(_losses(str(tmp_path / 'two')), losses, rtol=1e-5)
   # Parameters of another network are refused in one line naming the file, before the run writes anything.
   other = os.path.join(ROOT, 'pretrained', 'cpu.msgpack')
   refused = subprocess.run(_command(str(tmp_path / 'other'), *SHORT, f'--config.init_params={other}'),
