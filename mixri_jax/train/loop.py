@@ -81,17 +81,17 @@ def _start(config, manager, init, abstract, init_params=None) -> tuple[TrainStat
   return (*restored, iterator)
 
 
-# Fields a resumed run may change: how long it runs, how it logs, saves and validates, its evaluation settings,
-# where its data lie and how they are read, the learning rate and clipping that the NaN guard's advice
-# changes, and how the model is computed (kernels, attention, iterations, remat: the same function of
-# the same parameters). Every other field (the model, the data's content, seed, batch size, the loss, the rest of the
-# optimiser) must be what WORKDIR/config.json holds: a checkpoint continued under another config is another
-# experiment with the first one's label.
-RESUME_MAY_CHANGE = ('total_steps', 'train_minutes', 'stop_at_step', 'log_every', 'tensorboard', 'checkpoint_every',
-                     'keep_checkpoints', 'eval_every', 'eval_batches', 'distributed', 'eval', 'evals',
-                     'optim.learning_rate',
-                     'optim.grad_clip_norm', 'data.dataset_dir', 'data.synthetic_dir', 'data.num_workers',
-                     'data.prefetch', 'data.max_bad_samples', 'model.kernels', 'model.attention',
+# Fields a resumed run may change: how long it runs, the params a new run starts from (a resume restores its
+# own), how it logs, saves and validates, its evaluation settings, where its data lie and how they are read,
+# the learning rate and clipping that the NaN guard's advice changes, and how the model is computed (kernels,
+# attention, iterations, remat: the same function of the same parameters). Every other field (the model, the
+# data's content, seed, batch size, the loss, the rest of the optimiser) must be what WORKDIR/config.json
+# holds: a checkpoint continued under another config is another experiment with the first one's label.
+RESUME_MAY_CHANGE = ('total_steps', 'train_minutes', 'stop_at_step', 'init_params', 'log_every', 'tensorboard',
+                     'checkpoint_every', 'keep_checkpoints', 'eval_every', 'eval_batches', 'distributed', 'eval',
+                     'evals', 'optim.learning_rate', 'optim.grad_clip_norm', 'data.dataset_dir',
+                     'data.synthetic_dir', 'data.num_workers', 'data.prefetch', 'data.max_bad_samples',
+                     'model.kernels', 'model.attention',
                      'model.iterations', 'model.remat', 'deterministic_gpu')
 
 
