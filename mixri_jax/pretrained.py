@@ -93,6 +93,7 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
   returns that JSON's dict. FileNotFoundError where WORKDIR has no checkpoint."""
   if config.eval.random_init:
     raise ValueError('eval.random_init: export ships trained params; unset it')
+  commit = _commit()  # before `out` is written: re-exporting over a tracked file would read as '+dirty'
   params, step = restore_params(MixRI(config.model), config, workdir)
   params = jax.tree.map(np.asarray, jax.device_get(params))
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
@@ -107,7 +108,7 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
   info = {'params': os.path.basename(out), 'sha256': _sha256(out),
           'num_params': int(sum(leaf.size for leaf in jax.tree.leaves(params))),
           'config': config_file, 'overrides': overrides, 'train_command': command, 'workdir': str(workdir),
-          'step': int(step), 'commit': _commit(), 'validation': validation_at(workdir, step),
+          'step': int(step), 'commit': commit, 'validation': validation_at(workdir, step),
           'model': json.loads(config.model.to_json_best_effort())}
   with open(info_path(out), 'w') as f:
     json.dump(info, f, indent=2)
