@@ -93,3 +93,11 @@ def test_every_command_line_uses_absl_flags_and_takes_its_config_through_config_
     for name, kind in defines.items():
       if name in fields and kind != 'DEFINE_list' and (path, name) not in KEPT_DUPLICATES:
         raise AssertionError(f'{path}: --{name} duplicates --config.{name} (or --config.eval.{name})')
+
+
+def test_cpu_mix_leaves_the_realism_switches_off_and_photoreal_turns_them_on():
+  from configs.cpu_mix import PHOTOREAL
+  plain = load_config('configs/cpu_mix.py:a/folder')
+  photoreal = load_config('configs/cpu_mix.py:a/folder', {f'data.{k}': v for k, v in PHOTOREAL.items()})
+  for key, value in PHOTOREAL.items():
+    assert not plain.data[key] and photoreal.data[key] == value, key
