@@ -1,9 +1,9 @@
 """Trains MixRI: `python train.py --config configs/NAME.py --workdir DIR [--config.field=value ...]`.
 
 Started again with the same workdir, a run resumes from its newest checkpoint. With
---config.init_params=PATH.msgpack (exported by mixri_jax.pretrained) a new run starts from those parameters. With
---config.evals.dataset_dir=BOP_DIR, AR on that BOP set goes into metrics.jsonl at every eval_every step. Several processes: see
-docs/TRAINING.md.
+--config.init_params=PATH.msgpack (exported by mixri_jax.pretrained) a new run starts from those parameters.
+With --config.evals.dataset_dir=BOP_DIR, AR on that BOP set goes into metrics.jsonl at every eval_every step.
+Several processes: see docs/TRAINING.md.
 """
 import logging as std_logging
 import os

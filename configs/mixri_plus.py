@@ -10,12 +10,11 @@ rotation (an anchor among its 3 closest bank views, then the anchor's 3 nearest 
 """
 from configs import cpu, cpu_mix, paper, tiny
 
-_SCALES = {None: paper, 'paper': paper, 'cpu': cpu, 'cpu_mix': cpu_mix, 'tiny': tiny}
+_SCALES = {'': paper, 'paper': paper, 'cpu': cpu, 'cpu_mix': cpu_mix, 'tiny': tiny}
 
 
 def get_config(arg=None):
   scale, _, folder = (arg or '').partition(':')
-  scale = scale or None
   if scale not in _SCALES:
     raise ValueError(f'configs/mixri_plus.py: unknown scale {scale!r}; one of paper, cpu, cpu_mix:FOLDER, tiny')
   c = _SCALES[scale].get_config(folder or None)

@@ -91,8 +91,7 @@ RESUME_MAY_CHANGE = ('total_steps', 'train_minutes', 'stop_at_step', 'init_param
                      'checkpoint_every', 'keep_checkpoints', 'eval_every', 'eval_batches', 'distributed', 'eval',
                      'evals', 'optim.learning_rate', 'optim.grad_clip_norm', 'data.dataset_dir',
                      'data.synthetic_dir', 'data.num_workers', 'data.prefetch', 'data.max_bad_samples',
-                     'model.kernels', 'model.attention',
-                     'model.iterations', 'model.remat', 'deterministic_gpu')
+                     'model.kernels', 'model.attention', 'model.iterations', 'model.remat', 'deterministic_gpu')
 
 
 class ConfigMismatch(ValueError):
