@@ -28,16 +28,19 @@ REFINEMENTS = ('none', 'lm')
 
 
 def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float = 8.0, iters: int = 200,
-               min_points: int = 6, confidence: float = 0.999, seed: int = 0, refine: str = 'none'):
+               min_points: int = 6, confidence: float = 0.999, refine: str = 'none'):
   """RANSAC + SQPnP on the visible matches.
 
   points: [N, 3] p_k, object frame, metres; uv: [N, 2] u_{0,k}, pixels of the camera K (crop pixels with K');
   occ_prob: [N] sigmoid(occ_logit), a point is used where occ_prob <= tau_occ (tau_occ = 1 keeps all);
   K: [3, 3]; reproj_px: RANSAC inlier threshold, pixels; iters: RANSAC iterations; min_points: fewest usable
-  points (never below 4, which OpenCV's RANSAC requires); seed: OpenCV's RNG, so a solve is reproducible;
-  refine: 'none' (the paper's RANSAC + SQPnP) or 'lm' (then Levenberg-Marquardt on RANSAC's inliers).
+  points (never below 4, which OpenCV's RANSAC requires); refine: 'none' (the paper's RANSAC + SQPnP) or 'lm' (then Levenberg-Marquardt on RANSAC's inliers).
   Returns PoseResult, or None when fewer than min_points are usable, the solve fails, or the pose puts the
   object behind the camera. Never raises for such a detection.
+
+  OpenCV's RANSAC draws its minimal samples from a generator of its own with a fixed seed, so a solve is a
+  function of its inputs alone. With mostly wrong matches it is a sensitive one: the matches moved by float
+  rounding can give another pose (RESULTS.md, "RANSAC's iterations").
   """
   if refine not in REFINEMENTS:
     raise ValueError(f'refine: {refine!r} is not one of {REFINEMENTS}')
@@ -48,7 +51,6 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
   if use.sum() < max(min_points, 4):
     return None
   object_points, image_points = points[use], uv[use]
-  cv2.setRNGSeed(seed)
   try:
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
         object_points, image_points, np.asarray(K, np.float64), None, iterationsCount=int(iters),

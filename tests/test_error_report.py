@@ -98,7 +98,7 @@ def test_solve_pose_exposes_its_inliers_and_its_pose_is_opencvs_own():
   uv[:20] = rng.uniform(0, 224, (20, 2))  # outliers
   occ = np.zeros(120)
   occ[100:] = 0.95  # occluded: not used, never inliers
-  result = solve_pose(points, uv, occ, K_CROP, seed=7)
+  result = solve_pose(points, uv, occ, K_CROP)
   assert result.inliers.shape == (120,) and result.inliers.dtype == bool
   assert result.inliers.sum() == result.num_inliers and result.num_points == 100
   assert not result.inliers[100:].any()

@@ -83,11 +83,10 @@ def test_score_is_detection_score_times_inlier_ratio():
   crop = types.SimpleNamespace(K_crop=K)
   few = occ_prob.copy()
   few[:56] = 1.0  # 4 usable points: below min_points
-  found, missed = methods.solve_all([refs_, refs_], [uv, uv], [occ_prob, few], [detection] * 2, [crop] * 2,
-                                    config, seeds=[0, 0])
+  found, missed = methods.solve_all([refs_, refs_], [uv, uv], [occ_prob, few], [detection] * 2, [crop] * 2, config)
   np.testing.assert_allclose(found.T_m2c, T, atol=1e-6)
   assert found.score == pytest.approx(0.8 * 45 / 60)
   assert missed.T_m2c is None and missed.score == 0.0
   config.eval.score = 'det'
-  only_detection, = methods.solve_all([refs_], [uv], [occ_prob], [detection], [crop], config, seeds=[0])
+  only_detection, = methods.solve_all([refs_], [uv], [occ_prob], [detection], [crop], config)
   assert only_detection.score == 0.8

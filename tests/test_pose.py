@@ -1,4 +1,7 @@
 """RANSAC + SQPnP (docs/PROTOCOL.md, "Pose"): exact matches recover the pose, noise and outliers stay close, bad input gives None."""
+import concurrent.futures
+
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -53,6 +56,18 @@ def test_noise_outliers_and_occlusion_flags():
   unflagged = solve_pose(points, garbage, occ, K_CROP, tau_occ=1.0)
   assert unflagged.num_points == 240 and unflagged.inlier_ratio < 0.75
   assert _errors(unflagged.T_m2c, T)[0] < 0.02
+
+
+def test_a_solve_depends_on_its_inputs_alone_not_on_the_thread_or_opencvs_global_generator():
+  points, uv, _, rng = _scene()
+  hard = uv + rng.normal(0, 8.0, uv.shape)
+  hard[:170] = rng.uniform(0, 224, (170, 2))  # 70% wrong matches: RANSAC's samples decide the pose
+  solve = lambda _: solve_pose(points, hard, np.zeros(len(points)), K_CROP, reproj_px=16.0).T_m2c
+  first = solve(None)
+  cv2.setRNGSeed(12345)
+  with concurrent.futures.ThreadPoolExecutor(2) as pool:
+    for again in pool.map(solve, range(4)):
+      np.testing.assert_array_equal(again, first)
 
 
 def test_failures_return_none():

@@ -104,11 +104,10 @@ def check_depth(T_m2c: np.ndarray, distance: float, tolerance: float) -> np.ndar
   return T
 
 
-def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool=None,
-              objects=None) -> list[Estimate]:
+def solve_all(references, uvs, occ_probs, detections, crops, config, pool=None, objects=None) -> list[Estimate]:
   """PnP per detection: `pose.solve_pose` on its references' points p_k [N, 3] and the matches u_{0,k} [N, 2]
   with occlusion probabilities [N], in its crop camera K', with config.eval's tau_occ and RANSAC settings; on
-  the threads of `pool` (a concurrent.futures executor) where given: each solve is seeded by its detection, so
+  the threads of `pool` (a concurrent.futures executor) where given: a solve depends on its inputs alone, so
   the poses do not depend on the threads.
 
   The CSV score (config.eval.score, checked by run.check_config) is the detection score x the RANSAC inlier
@@ -121,10 +120,10 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
   if c.depth_check > 0 and objects is None:
     raise ValueError('eval.depth_check needs the onboarded objects')
 
-  def solve(refs, uv, occ_prob, d, crop, seed):
+  def solve(refs, uv, occ_prob, d, crop):
     solved = pose.solve_pose(refs.points, uv, occ_prob, crop.K_crop, tau_occ=c.tau_occ,
                              reproj_px=c.ransac_reproj_px, iters=c.ransac_iters, min_points=c.min_points,
-                             seed=seed, refine=c.pnp_refine)
+                             refine=c.pnp_refine)
     if solved is None:
       return Estimate(None, 0.0, refs, uv, occ_prob)
     ratio = solved.inlier_ratio if c.score == 'det_x_inliers' else 1.0
@@ -132,7 +131,7 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, seeds, pool
     if c.depth_check > 0:
       T = check_depth(T, box_distance(objects[d.obj_id], refs, crop, config), c.depth_check)
     return Estimate(T, d.score * ratio, refs, uv, occ_prob, solved.inliers, solved.num_points)
-  return list((pool.map if pool is not None else map)(solve, references, uvs, occ_probs, detections, crops, seeds))
+  return list((pool.map if pool is not None else map)(solve, references, uvs, occ_probs, detections, crops))
 
 
 def reference_features(network, obj, refs: References, folder: str = '') -> np.ndarray:
@@ -183,8 +182,7 @@ def submit_network_estimates(network, objects: dict, detections, crops, config, 
 
   def collect():
     outputs = pending()
-    return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, seeds, pool,
-                     objects)
+    return solve_all(references, outputs['uv'], outputs['occ_prob'], detections, crops, config, pool, objects)
   return collect
 
 
@@ -196,7 +194,7 @@ def oracle_estimates(network, objects: dict, detections, crops, truth, config, s
   solvable = [i for i, m in enumerate(matches) if m is not None]
   solved = solve_all([references[i] for i in solvable], [matches[i][0] for i in solvable],
                      [matches[i][1] for i in solvable], [detections[i] for i in solvable],
-                     [crops[i] for i in solvable], config, [seeds[i] for i in solvable], pool, objects)
+                     [crops[i] for i in solvable], config, pool, objects)
   estimates = [Estimate(None, 0.0, refs) for refs in references]
   for i, estimate in zip(solvable, solved):
     estimates[i] = estimate
