@@ -61,7 +61,8 @@ def main(argv):
     sigma = 0.0 if repeat == 0 else _JITTER.value
     rng = np.random.default_rng(repeat)
     network.predict, network.match = _Jittered(predict, rng, sigma), _Jittered(match, rng, sigma)
-    _, scores = evaluator.run(output=os.path.join(_OUT.value, f'repeat{repeat}', 'mixri_set-test.csv'), network=network)
+    output = os.path.join(_OUT.value, f'repeat{repeat}', 'mixri_set-test.csv')
+    _, scores = evaluator.run(output=output, network=network)
     ars.append(float(scores['AR']))
     print(f'jitter {sigma:g} px, repeat {repeat}: AR {100 * ars[-1]:.1f}', flush=True)
   jittered = np.array(ars[1:]) * 100
