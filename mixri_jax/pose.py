@@ -34,7 +34,8 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
   points: [N, 3] p_k, object frame, metres; uv: [N, 2] u_{0,k}, pixels of the camera K (crop pixels with K');
   occ_prob: [N] sigmoid(occ_logit), a point is used where occ_prob <= tau_occ (tau_occ = 1 keeps all);
   K: [3, 3]; reproj_px: RANSAC inlier threshold, pixels; iters: RANSAC iterations; min_points: fewest usable
-  points (never below 4, which OpenCV's RANSAC requires); refine: 'none' (the paper's RANSAC + SQPnP) or 'lm' (then Levenberg-Marquardt on RANSAC's inliers).
+  points (never below 4, which OpenCV's RANSAC requires); refine: 'none' (the paper's RANSAC + SQPnP) or 'lm'
+  (then Levenberg-Marquardt on RANSAC's inliers).
   Returns PoseResult, or None when fewer than min_points are usable, the solve fails, or the pose puts the
   object behind the camera. Never raises for such a detection.
 
