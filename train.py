@@ -32,11 +32,11 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   logging.get_absl_handler().addFilter(_quiet_orbax)
-  # The BOP evaluation of config.evals (none by default) checks its inputs before training starts.
   config = _CONFIG.value
   distributed.initialize(config.distributed)  # before anything touches a JAX backend, as loading params does
   # A fine-tune's starting params, checked against config.model before anything is written.
   init_params = pretrained.load(config.init_params, config) if config.init_params else None
+  # The BOP evaluation of config.evals (none by default) checks its inputs before training starts.
   train_and_evaluate(config, _WORKDIR.value, on_eval=training_evaluation(config, _WORKDIR.value),
                      init_params=init_params)
 
