@@ -5,7 +5,9 @@ by up to 3e-5), then PnP and the scorer as usual, once without and `repeats` tim
   python bench/ransac_noise.py --config configs/cpu.py --params pretrained/cpu.msgpack --dataset_dir DATA \
     --detections DATA/detections_cnos.json --out results/noise [--repeats 5] [--jitter_px 1e-4] [--config.eval...]
 
-Prints one line per evaluation and the spread; OUT/noise.json holds the ARs.
+Prints one line per evaluation and the spread; OUT/noise.json holds the ARs. With --compare_cache it instead
+evaluates once without and once with config.eval.cache_reference_features and compares the two paths' matches
+and poses detection by detection.
 """
 import json
 import os
@@ -29,6 +31,8 @@ _DETECTIONS = flags.DEFINE_string('detections', 'gt', "'gt' or a CNOS-format JSO
 _OUT = flags.DEFINE_string('out', None, 'Folder for the CSVs and noise.json.')
 _REPEATS = flags.DEFINE_integer('repeats', 5, 'Evaluations with jitter.')
 _JITTER = flags.DEFINE_float('jitter_px', 1e-4, 'Standard deviation of the jitter on u0, crop pixels.')
+_COMPARE_CACHE = flags.DEFINE_bool('compare_cache', False, "Compare the feature cache's path with the whole "
+                                   'forward instead of jittering.')
 flags.mark_flags_as_required(['config', 'params', 'dataset_dir', 'out'])
 
 
@@ -49,10 +53,35 @@ class _Jittered:
     return collect
 
 
+def compare_cache(config, params) -> None:
+  """Both paths of the network on the same detections: how far their matches and poses lie apart."""
+  runs = []
+  for cache in (False, True):
+    run_config = config.copy_and_resolve_references()
+    run_config.eval.cache_reference_features = cache
+    evaluator = BopEvaluator(run_config, _DATASET_DIR.value, _DETECTIONS.value, progress=False)
+    output = os.path.join(_OUT.value, f'cache={cache}', 'mixri_set-test.csv')
+    estimates, scores = evaluator.run(output=output, network=Network(run_config, params))
+    runs.append([estimate for _, estimate in estimates])
+    print(f'cache_reference_features={cache}: AR {100 * scores["AR"]:.1f}', flush=True)
+  moved = np.concatenate([np.abs(a.uv - b.uv).max(-1) for a, b in zip(*runs) if a.uv is not None])
+  print(f'matches: {len(moved)}; moved by more than 0.01 px: {(moved > 0.01).sum()} (the most: {moved.max():.3g} '
+        f'px); the others at most {moved[moved <= 0.01].max():.2g} px')
+  both = [(a, b) for a, b in zip(*runs) if a.T_m2c is not None and b.T_m2c is not None]
+  shift = np.array([np.abs(a.T_m2c[:3, 3] - b.T_m2c[:3, 3]).max() for a, b in both])
+  still = np.array([np.abs(a.uv - b.uv).max() < 1e-3 for a, b in both])
+  print(f'poses in both: {len(both)}; translation moved by more than 1 mm: {np.mean(shift > 1e-3):.0%} (median '
+        f'{1000 * np.median(shift):.1f} mm); of the {still.sum()} whose matches moved less than 1e-3 px: '
+        f'{(still & (shift > 1e-3)).sum()}')
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   config = _CONFIG.value
+  if _COMPARE_CACHE.value:
+    compare_cache(config, pretrained.load(_PARAMS.value, config))
+    return
   network = Network(config, pretrained.load(_PARAMS.value, config))
   predict, match = network.predict, network.match
   evaluator = BopEvaluator(config, _DATASET_DIR.value, _DETECTIONS.value, progress=False)
