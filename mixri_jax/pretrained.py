@@ -6,12 +6,14 @@
 The params file is flax.serialization.msgpack_serialize of the params pytree: flax's own format, it keeps the
 nested module names exactly as the model builds them and holds only arrays (nothing executes when it is read,
 unlike a pickle). The JSON beside it records the config file and the overrides of the export command, the
-training command, the step, the commit, the validation metrics at or before that step, the number of
-parameters and the file's sha256.
+training command, the crop size (config.image_size) it was trained at, the step, the commit, the validation
+metrics at or before that step, the number of parameters and the file's sha256.
 
 `export` reads the newest checkpoint of WORKDIR that restores and verifies against the checksums the trainer
 recorded (evaluate/network.restore_params over train/checkpoints' format), read-only: it may run beside the
-training that writes them. `load` checks the file against the model built from the config.
+training that writes them. `load` checks the file against the model built from the config, and warns where
+the config's crop size is not the one the params were trained at (the network runs at any size, but does
+worse at another: RESULTS.md).
 """
 import hashlib
 import json
@@ -22,6 +24,7 @@ import subprocess
 import jax
 import ml_collections
 import numpy as np
+from absl import logging
 from flax import serialization
 
 from mixri_jax.config import check_trained_model
@@ -108,6 +111,7 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
   info = {'params': os.path.basename(out), 'sha256': _sha256(out),
           'num_params': int(sum(leaf.size for leaf in jax.tree.leaves(params))),
           'config': config_file, 'overrides': overrides, 'train_command': command, 'workdir': str(workdir),
+          'image_size': int(config.image_size),
           'step': int(step), 'commit': commit, 'validation': validation_at(workdir, step),
           'model': json.loads(config.model.to_json_best_effort())}
   with open(info_path(out), 'w') as f:
@@ -119,7 +123,8 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
 def load(path: str, config: ml_collections.ConfigDict):
   """The params pytree of `path`, checked against the model built from `config` (every name, shape and dtype)
   and, where the JSON beside it records them, against its sha256 and the model config they were trained with
-  (config.check_trained_model). ValueError naming the file on a mismatch."""
+  (config.check_trained_model). ValueError naming the file on a mismatch; a logged warning where the JSON
+  records another image_size than config's."""
   with open(path, 'rb') as f:
     data = f.read()
   info = info_path(path)
@@ -130,6 +135,9 @@ def load(path: str, config: ml_collections.ConfigDict):
                        'replaced file)')
     if 'model' in recorded:
       check_trained_model(recorded['model'], config.model, info)
+    if recorded.get('image_size', config.image_size) != config.image_size:
+      logging.warning('%s: the params were trained at image_size %d, config.image_size is %d here', info,
+                      recorded['image_size'], config.image_size)
   try:
     params = serialization.msgpack_restore(data)
   except Exception as error:  # pylint: disable=broad-except  (msgpack raises its own types for bad bytes)

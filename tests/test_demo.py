@@ -4,6 +4,7 @@ shipped params without training, says in one line when there are none and trains
 different models train in different workdirs."""
 import glob
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -72,6 +73,17 @@ def test_exported_params_load_back_with_their_provenance(workdir, exported):
   loaded = pretrained.load(out, config)
   assert jax.tree.structure(loaded) == jax.tree.structure(expected)
   assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(expected)))
+
+
+def test_params_loaded_at_another_crop_size_than_they_were_trained_at_say_so(exported, caplog):
+  out, info = exported
+  assert info['image_size'] == load_config(TINY).image_size
+  with caplog.at_level(logging.WARNING):
+    pretrained.load(out, load_config(TINY))
+  assert 'image_size' not in caplog.text
+  with caplog.at_level(logging.WARNING):
+    pretrained.load(out, load_config(TINY, {'image_size': 96}))  # the network runs at any multiple of 8
+  assert f'tiny.json: the params were trained at image_size {info["image_size"]}, config.image_size is 96' in caplog.text
 
 
 def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(exported, tmp_path):
