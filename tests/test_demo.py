@@ -178,6 +178,9 @@ def test_every_shipped_params_file_loads_under_the_config_it_is_named_for(path):
   base, _, arg = os.path.splitext(os.path.basename(path))[0].partition('-')  # 'mixri_plus-cpu'
   config_file = os.path.join('configs', base + '.py') + (f':{arg}' if arg else '')
   assert pretrained.default_path(config_file) == path
-  params = pretrained.load(path, load_config(config_file))  # its sha256, its recorded model, every leaf
+  config = load_config(config_file)
+  params = pretrained.load(path, config)  # its sha256, its recorded model, every leaf
   with open(pretrained.info_path(path)) as f:
-    assert sum(leaf.size for leaf in jax.tree.leaves(params)) == json.load(f)['num_params']
+    info = json.load(f)
+  assert sum(leaf.size for leaf in jax.tree.leaves(params)) == info['num_params']
+  assert info['image_size'] == config.image_size  # the config it is named for runs it at the crop it learnt
