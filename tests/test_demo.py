@@ -83,7 +83,8 @@ def test_params_loaded_at_another_crop_size_than_they_were_trained_at_say_so(exp
   assert 'image_size' not in caplog.text
   with caplog.at_level(logging.WARNING):
     pretrained.load(out, load_config(TINY, {'image_size': 96}))  # the network runs at any multiple of 8
-  assert f'tiny.json: the params were trained at image_size {info["image_size"]}, config.image_size is 96' in caplog.text
+  trained = info['image_size']
+  assert f'tiny.json: the params were trained at image_size {trained}, config.image_size is 96' in caplog.text
 
 
 def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(exported, tmp_path):
