@@ -64,6 +64,18 @@ MODEL_TEST_TIME = ('softargmax_temperature', 'softargmax_radius', 'mixer_iters',
                    'marq_iters')
 
 
+def check_trained_config(trained: dict, config: ml_collections.ConfigDict, source: str) -> None:
+  """Compares the config params were trained with (`trained`, as JSON, recorded in `source`: a run's
+  WORKDIR/config.json, or a params file's provenance JSON, which records its 'model' and 'image_size' the same
+  way) with `config`, the one they are about to run under: check_trained_model on the model section, and a
+  logged warning where `source` records another image_size (the network runs at any crop size, but does worse
+  at one it did not learn)."""
+  check_trained_model(trained.get('model', {}), config.model, source)
+  if trained.get('image_size', config.image_size) != config.image_size:
+    logging.warning('%s: the params were trained at image_size %d, config.image_size is %d here', source,
+                    trained['image_size'], config.image_size)
+
+
 def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source: str) -> None:
   """Compares the model section the params were trained with (`trained`, as JSON, recorded in `source`) with
   `model`, the one they are about to run under. ValueError naming `source` and the fields where they differ

@@ -24,10 +24,9 @@ import subprocess
 import jax
 import ml_collections
 import numpy as np
-from absl import logging
 from flax import serialization
 
-from mixri_jax.config import check_trained_model
+from mixri_jax.config import check_trained_config
 from mixri_jax.evaluate.network import init_params, restore_params
 from mixri_jax.files import load_json
 from mixri_jax.model import MixRI
@@ -123,8 +122,8 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
 def load(path: str, config: ml_collections.ConfigDict):
   """The params pytree of `path`, checked against the model built from `config` (every name, shape and dtype)
   and, where the JSON beside it records them, against its sha256 and the model config they were trained with
-  (config.check_trained_model). ValueError naming the file on a mismatch; a logged warning where the JSON
-  records another image_size than config's."""
+  and crop size (config.check_trained_config). ValueError naming the file on a mismatch; a logged warning
+  where the JSON records another image_size than config's."""
   with open(path, 'rb') as f:
     data = f.read()
   info = info_path(path)
@@ -133,11 +132,7 @@ def load(path: str, config: ml_collections.ConfigDict):
     if recorded.get('sha256') and hashlib.sha256(data).hexdigest() != recorded['sha256']:
       raise ValueError(f'{path}: its sha256 differs from the one {os.path.basename(info)} records (a damaged or '
                        'replaced file)')
-    if 'model' in recorded:
-      check_trained_model(recorded['model'], config.model, info)
-    if recorded.get('image_size', config.image_size) != config.image_size:
-      logging.warning('%s: the params were trained at image_size %d, config.image_size is %d here', info,
-                      recorded['image_size'], config.image_size)
+    check_trained_config(recorded, config, info)
   try:
     params = serialization.msgpack_restore(data)
   except Exception as error:  # pylint: disable=broad-except  (msgpack raises its own types for bad bytes)

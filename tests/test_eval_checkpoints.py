@@ -151,3 +151,16 @@ def test_params_run_only_under_the_model_config_they_were_trained_with(tmp_path,
     assert restore_params(model, config, workdir)[1] == 7
   assert f'model.softargmax_radius=1.0 there, {config.model.softargmax_radius!r} here' in caplog.text
   assert 'does not record model.query_position_encoding' in caplog.text
+
+
+def test_a_run_evaluated_at_another_crop_size_than_it_was_trained_at_says_so(tmp_path, model, config, caplog):
+  workdir = _workdir(tmp_path, model, config)
+  _recorded(workdir, config)
+  with caplog.at_level(logging.WARNING):
+    assert restore_params(model, config, workdir)[1] == 7
+  assert 'image_size' not in caplog.text
+  larger = load_config('configs/tiny.py', {'image_size': 96})  # the same params run at any multiple of 8
+  with caplog.at_level(logging.WARNING):
+    assert restore_params(model, larger, workdir)[1] == 7
+  assert (f'config.json: the params were trained at image_size {config.image_size}, config.image_size is 96 here'
+          in caplog.text)

@@ -11,7 +11,7 @@ import orbax.checkpoint as ocp
 from absl import logging
 
 from mixri_jax.batch import zero_model_inputs
-from mixri_jax.config import check_trained_model
+from mixri_jax.config import check_trained_config
 from mixri_jax.evaluate.batching import PaddedJit, eval_devices
 from mixri_jax.files import load_json
 from mixri_jax.model import MixRI
@@ -29,7 +29,7 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   """The params of checkpoint `step` in WORKDIR/checkpoints, or of the newest readable one, and its step.
 
   Only the params are read (partial restore), so the evaluation config must match the training config's model
-  section (checked against WORKDIR/config.json: config.check_trained_model), not its optimiser; they are
+  section (checked against WORKDIR/config.json: config.check_trained_config), not its optimiser; they are
   verified against the checksums the trainer recorded with them
   (train/checkpoints.py). Without `step`, a newest checkpoint that cannot be read or verified (a save cut
   short, flipped bytes) is passed over with a warning for the one before it, as a resuming run does; with
@@ -40,7 +40,7 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   directory = os.path.join(os.path.abspath(workdir), 'checkpoints')
   recorded = os.path.join(os.path.abspath(workdir), 'config.json')
   if os.path.isdir(directory) and os.path.exists(recorded):
-    check_trained_model(load_json(recorded).get('model', {}), config.model, recorded)
+    check_trained_config(load_json(recorded), config, recorded)
   steps = []
   if os.path.isdir(directory):
     manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True),
