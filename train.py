@@ -14,6 +14,7 @@ from ml_collections import config_flags
 
 from mixri_jax import pretrained, user_errors
 from mixri_jax.config import check_values
+from mixri_jax.datasets.preparation import embedded
 from mixri_jax.evaluate.run import training_evaluation
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.loop import train_and_validate
@@ -50,8 +51,10 @@ def main(argv):
   # A fine-tune's starting params, checked against config.model before anything is written.
   init_params = pretrained.load(config.init_params, config) if config.init_params else None
   # The BOP evaluation of config.bop_evals (none by default) checks its inputs before training starts.
-  train_and_validate(config, _WORKDIR.value, on_validation=training_evaluation(config, _WORKDIR.value),
-                     init_params=init_params)
+  on_validation = training_evaluation(config, _WORKDIR.value)
+  # The data stage: config.data.dataset_dir, or the embedded dataset, prepared before training starts.
+  dataset_dir = embedded.training_data(config)
+  train_and_validate(config, _WORKDIR.value, dataset_dir, on_validation=on_validation, init_params=init_params)
 
 
 if __name__ == '__main__':

@@ -25,7 +25,7 @@ from ml_collections import config_flags
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from mixri_jax.datasets.input import loader  # noqa: E402
-from mixri_jax.datasets.preparation import shards  # noqa: E402
+from mixri_jax.datasets.formats import shards  # noqa: E402
 from mixri_jax.files import write_json  # noqa: E402
 from bench.timing import machine  # noqa: E402
 

@@ -50,7 +50,7 @@ def get_config(arg=None):
   c.refiner.normals = True                # surface normals rendered beside each view's RGB
   c.refiner.input_size = (240, 320)       # (H, W) of the observed crop and the renderings, pixels
 
-  # Training the refiner (python -m mixri_jax.train.refiner; MegaPose's recipe, mixri_jax/train/refiner.py):
+  # Training the refiner (python train_refiner.py; MegaPose's recipe, mixri_jax/train/refiner.py):
   c.refiner_train = ml_collections.ConfigDict()
   c.refiner_train.dataset_dir = ''        # a MegaPose-GSO folder; '' = the embedded synthetic training scenes
   c.refiner_train.init_params = ''        # a refiner params file to start from ('' = fresh from c.seed)

@@ -1,7 +1,7 @@
 """The refiner that trains on a 2-core CPU in about an hour (MegaPose's recipe at configs/cpu.py's refiner
 layout: a ResNet-10 of width 16, one view, 96 x 128), on a MegaPose-GSO folder:
 
-  python -m mixri_jax.train.refiner --config configs/refiner_cpu.py --workdir runs/refiner_cpu \
+  python train_refiner.py --config configs/refiner_cpu.py --workdir runs/refiner_cpu \
     --config.refiner_train.dataset_dir=SCENES
 
 Its params (WORKDIR/refiner.msgpack) refine under configs/cpu.py: --config.test.refiner=WORKDIR/refiner.msgpack.

@@ -131,8 +131,7 @@ def run(config: ml_collections.ConfigDict, config_file: str, overrides: dict, tr
   if train:
     if 'train_minutes' not in overrides:
       config.train_minutes = DEFAULT_MINUTES
-    embedded.ensure_synthetic(config, progress)
-    train_and_validate(config, workdir)
+    train_and_validate(config, workdir, embedded.training_data(config, progress))
     params, step = restore_params(MixRI(config.model), config, workdir)
     source = f'trained in {workdir} (step {step})'
   else:

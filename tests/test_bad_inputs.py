@@ -60,7 +60,8 @@ from mixri_jax.bop import csv_io, score
 from mixri_jax.config import load_config
 from mixri_jax.datasets.formats import bop, megapose_gso, records
 from mixri_jax.datasets.engine import scenes, synthetic
-from mixri_jax.datasets.preparation import banks, prepare, shards
+from mixri_jax.datasets.formats import shards
+from mixri_jax.datasets.preparation import banks, prepare
 from mixri_jax.datasets.input import loader
 from mixri_jax.datasets.formats.records import FormatError
 from mixri_jax.evaluate.references import bank_cache
@@ -394,7 +395,7 @@ def test_a_second_run_on_a_workdir_is_refused_naming_the_first(tmp_path):
   workdir = str(tmp_path / 'run')
   with WorkdirLock(workdir):
     with pytest.raises(WorkdirLocked, match=f'in use by pid {os.getpid()} on host {socket.gethostname()}'):
-      loop.train_and_validate(load_config(TINY), workdir)
+      loop.train_and_validate(load_config(TINY), workdir, str(tmp_path / 'unused'))
     assert os.listdir(workdir) == ['lock']  # the refused run wrote nothing
   assert not os.listdir(workdir)  # released
 

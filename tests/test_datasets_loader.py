@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from mixri_jax.config import load_config
-from mixri_jax.datasets.preparation import embedded, prepare, shards
+from mixri_jax.datasets.formats import shards
+from mixri_jax.datasets.preparation import embedded, prepare
 from mixri_jax.datasets.input import augment, loader
 from mixri_jax.files import FormatError, load_json
 

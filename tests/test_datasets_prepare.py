@@ -11,7 +11,8 @@ from array_record.python import array_record_module
 from mixri_jax import refs
 from mixri_jax.config import load_config
 from mixri_jax.datasets.engine import objects, scenes, synthetic, textures
-from mixri_jax.datasets.preparation import prepare, shards
+from mixri_jax.datasets.formats import shards
+from mixri_jax.datasets.preparation import prepare
 from mixri_jax.geometry import camera, rotations
 from mixri_jax.geometry.rotations import transform_points
 from mixri_jax.mesh import Mesh

@@ -24,7 +24,7 @@ MIDDLE = {
     'datasets.formats': (),
     'datasets.engine': ('datasets.formats',),
     'datasets.preparation': ('datasets.engine',),
-    'datasets.input': ('datasets.preparation',),
+    'datasets.input': ('datasets.formats',),
     'bop': ('datasets.formats',),
     'train': ('datasets.input',),
     'evaluate': ('datasets.preparation', 'bop'),

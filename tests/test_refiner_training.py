@@ -79,9 +79,9 @@ def test_iterations_grow_from_one():
 
 
 def test_a_resumed_run_ends_where_an_uninterrupted_one_does(source, tmp_path):
-  straight = refiner_training.train(_config(source, 4), str(tmp_path / 'straight'), progress=False)
-  refiner_training.train(_config(source, 2), str(tmp_path / 'cut'), progress=False)
-  resumed = refiner_training.train(_config(source, 4), str(tmp_path / 'cut'), progress=False)
+  straight = refiner_training.train(_config(source, 4), str(tmp_path / 'straight'), source, progress=False)
+  refiner_training.train(_config(source, 2), str(tmp_path / 'cut'), source, progress=False)
+  resumed = refiner_training.train(_config(source, 4), str(tmp_path / 'cut'), source, progress=False)
   assert int(resumed.step) == int(straight.step) == 4
   for a, b in zip(jax.tree.leaves(straight.params), jax.tree.leaves(resumed.params)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -92,6 +92,13 @@ def test_a_resumed_run_ends_where_an_uninterrupted_one_does(source, tmp_path):
   for a, b in zip(jax.tree.leaves(straight.params), jax.tree.leaves(loaded)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
   assert load_refiner(config) is not None
+  # train_refiner.py --export writes the newest checkpoint as the same file; a workdir without one is refused.
+  exported = str(tmp_path / 'exported.msgpack')
+  refiner_training.export_newest(_config(source, 4), str(tmp_path / 'straight'), exported)
+  with open(exported, 'rb') as f, open(config.test.refiner, 'rb') as g:
+    assert f.read() == g.read()
+  with pytest.raises(ValueError, match='no checkpoint to export'):
+    refiner_training.export_newest(_config(source, 4), str(tmp_path / 'empty'), exported)
 
 
 def test_a_fresh_refiner_starts_near_the_identity_update():

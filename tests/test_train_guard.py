@@ -70,7 +70,7 @@ def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pa
                         'validate_every': 100, 'log_every': 1})
   workdir = str(tmp_path / 'run')
   with pytest.raises(loop.NonFiniteError, match=r'step 4: loss inf.*last good checkpoint is step 2'):
-    loop.train_and_validate(config, workdir)
+    loop.train_and_validate(config, workdir, config.data.dataset_dir)
   assert sorted(os.listdir(os.path.join(workdir, 'checkpoints'))) == ['2']
   assert [r['step'] for r in read_metrics(workdir)] == [1, 2, 3]
   assert not os.path.exists(os.path.join(workdir, 'lock'))  # the stopped run released its workdir

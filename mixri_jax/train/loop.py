@@ -1,4 +1,4 @@
-"""`train_and_validate(config, workdir)`: the training run (docs/TRAINING.md), from a fresh start or from its last
+"""`train_and_validate(config, workdir, dataset_dir)`: the training run (docs/TRAINING.md), from a fresh start or from its last
 checkpoint, with metrics, validation, a progress bar and a guard against non-finite losses."""
 import contextlib
 import functools
@@ -14,7 +14,6 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from mixri_jax.config import check_values, differences, upgrade_recorded
-from mixri_jax.datasets.preparation import embedded
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
 from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints, distributed
@@ -121,9 +120,11 @@ def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
     logging.warning('resuming with changed settings: %s', describe(allowed))
 
 
-def train_and_validate(config: ml_collections.ConfigDict, workdir: str, on_validation=None,
+def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, on_validation=None,
                        init_params=None) -> TrainState:
-  """Trains MixRI for `config.total_steps` steps of `config.batch_size` global samples; returns the last state.
+  """Trains MixRI for `config.total_steps` steps of `config.batch_size` global samples on the prepared dataset
+  `dataset_dir` (its train and val splits; embedded.training_data(config) names or makes it); returns the last
+  state.
 
   Writes WORKDIR/config.json, WORKDIR/metrics.jsonl (a record every `log_every` steps and at the end, with the
   validation loss every `validate_every` steps) and WORKDIR/checkpoints (every `checkpoint_every` steps and at the
@@ -173,8 +174,8 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, on_valid
         temporary = workdir / 'config.json.tmp'
         temporary.write_text(config.to_json_best_effort(indent=2))
         temporary.replace(workdir / 'config.json')
-      return _train(config, workdir, mesh, manager, abstract, state, next_batch, iterator, loss_fn, optimizer,
-                    schedule, is_main, on_validation)
+      return _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, loss_fn,
+                    optimizer, schedule, is_main, on_validation)
     finally:
       checkpoints.wait(manager)
       manager.close()
@@ -183,14 +184,8 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, on_valid
       lock.release()
 
 
-def _loaders(config) -> tuple[Loader, Loader]:
-  """This process's training and validation loaders. The embedded data, when used, is made by process 0 before
-  the others look for it, and found once by each."""
-  dataset_dir = config.data.dataset_dir
-  if not dataset_dir:
-    made = embedded.ensure_synthetic(config) if jax.process_index() == 0 else None
-    multihost_utils.sync_global_devices('mixri_jax embedded data ready')
-    dataset_dir = made or embedded.ensure_synthetic(config)  # the others find what process 0 made
+def _loaders(config, dataset_dir) -> tuple[Loader, Loader]:
+  """This process's training and validation loaders of the prepared dataset `dataset_dir`."""
   process = dict(process_index=jax.process_index(), process_count=jax.process_count(), dataset_dir=dataset_dir)
   return Loader(config, 'train', **process), Loader(config, 'val', **process)
 
@@ -230,8 +225,8 @@ def _validation(config, eval_step, params, val_loader, mesh, step, on_validation
   return scores
 
 
-def _train(config, workdir, mesh, manager, abstract, state, next_batch, iterator, loss_fn, optimizer, schedule,
-           is_main, on_validation=None):
+def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, loss_fn, optimizer,
+           schedule, is_main, on_validation=None):
   """The loop proper, from `state` (whose step is `next_batch`) and the data iterator state saved with it, to
   `config.total_steps`."""
   start_step, total = int(state.step), config.total_steps
@@ -239,7 +234,7 @@ def _train(config, workdir, mesh, manager, abstract, state, next_batch, iterator
   if start_step >= stop:
     return state
   writer = MetricsWriter(workdir, start_step, enabled=is_main, tensorboard=config.tensorboard)
-  train_loader, val_loader = _loaders(config)
+  train_loader, val_loader = _loaders(config, dataset_dir)
   eval_step = jit_eval_step(mesh, loss_fn)
   with contextlib.closing(train_loader.iterate(next_batch, iterator)) as batches, contextlib.closing(writer):
     batch = _to_device(next(batches), mesh)

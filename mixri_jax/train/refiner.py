@@ -1,7 +1,7 @@
 """Training the refiner (the paper's Table 5) with MegaPose's recipe on a MegaPose-GSO dataset:
 
-  python -m mixri_jax.train.refiner --config configs/refiner_cpu.py --workdir runs/refiner_cpu
-  python -m mixri_jax.train.refiner --config configs/refiner_cpu.py --workdir runs/refiner_cpu --export OUT.msgpack
+  python train_refiner.py --config configs/refiner_cpu.py --workdir runs/refiner_cpu
+  python train_refiner.py --config configs/refiner_cpu.py --workdir runs/refiner_cpu --export OUT.msgpack
 
 Each step draws config.refiner_train.batch_size visible instances (visib_fract >= min_visib_fract) of the
 dataset's images, a pure function of (config.seed, step), and perturbs their ground-truth poses as MegaPose
@@ -29,14 +29,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-from absl import flags, logging
-from ml_collections import config_flags
+from absl import logging
 from tqdm import tqdm
 
-from mixri_jax import user_errors
-from mixri_jax.config import check_values
 from mixri_jax.datasets.formats.megapose_gso import MegaPoseGSO
-from mixri_jax.datasets.preparation import embedded
 from mixri_jax.geometry import rotations
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine import views
@@ -251,16 +247,9 @@ def export(state: TrainState, config, path: str) -> dict:
   return refiner_params.save(path, jax.device_get(state.params), info)
 
 
-def dataset_root(config, progress: bool = True) -> str:
-  """refiner_train.dataset_dir, or the config's embedded synthetic training scenes (made if absent)."""
-  if config.refiner_train.dataset_dir:
-    return config.refiner_train.dataset_dir
-  return embedded.ensure_scenes(config, 'train', progress)
-
-
-def train(config: ml_collections.ConfigDict, workdir: str, progress: bool = True) -> TrainState:
-  """Trains to refiner_train.steps, resuming from the workdir's newest verified checkpoint; exports
-  WORKDIR/refiner.msgpack at the end. Returns the final state."""
+def train(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, progress: bool = True) -> TrainState:
+  """Trains to refiner_train.steps on the MegaPose-GSO folder `dataset_dir`, resuming from the workdir's newest
+  verified checkpoint; exports WORKDIR/refiner.msgpack at the end. Returns the final state."""
   c = config.refiner_train
   os.makedirs(workdir, exist_ok=True)
   with WorkdirLock(checkpoints.workdir_path(workdir)):
@@ -272,7 +261,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, progress: bool = True
     if restored is not None:
       state = restored[0]
       logging.info('resuming from step %d', int(state.step))
-    samples = Samples(dataset_root(config, progress), config, progress)
+    samples = Samples(dataset_dir, config, progress)
     metrics = MetricsWriter(workdir, int(state.step))
     bar = tqdm(total=c.steps, initial=int(state.step), desc='refiner', unit='step', disable=not progress)
     while int(state.step) < c.steps:
@@ -291,32 +280,10 @@ def train(config: ml_collections.ConfigDict, workdir: str, progress: bool = True
   return state
 
 
-def _define_flags():
-  """The command line's flags; defined only when this module runs as the program, so importing it (aot.py, the
-  tests) leaves absl's global flags alone."""
-  config = config_flags.DEFINE_config_file('config', None, 'A refiner training config (configs/refiner_*.py).')
-  workdir = flags.DEFINE_string('workdir', None, "The run's folder: checkpoints, metrics.jsonl, refiner.msgpack.")
-  out = flags.DEFINE_string('export', None, 'Only write the newest verified checkpoint as this params file.')
-  flags.mark_flags_as_required(['config', 'workdir'])
-  return config, workdir, out
-
-
-def main(argv, config_flag, workdir_flag, export_flag):
-  if len(argv) > 1:
-    raise ValueError(f'unexpected arguments: {argv[1:]}')
-  config, workdir = config_flag.value, workdir_flag.value
-  check_values(config)
-  if export_flag.value:
-    optimizer = make_optimizer(config)
-    manager = checkpoints.make_manager(workdir, config.refiner_train.keep_checkpoints)
-    restored = checkpoints.restore_latest(manager, initial_state(config, optimizer))
-    if restored is None:
-      raise ValueError(f'{workdir}: no checkpoint to export')
-    print(json.dumps(export(restored[0], config, export_flag.value)))
-    return
-  train(config, workdir)
-
-
-if __name__ == '__main__':
-  command_line = _define_flags()
-  user_errors.run(lambda argv: main(argv, *command_line), 'python -m mixri_jax.train.refiner')
+def export_newest(config, workdir: str, path: str) -> dict:
+  """Writes the newest verified checkpoint of `workdir` as the refiner params file `path`."""
+  manager = checkpoints.make_manager(workdir, config.refiner_train.keep_checkpoints)
+  restored = checkpoints.restore_latest(manager, initial_state(config, make_optimizer(config)))
+  if restored is None:
+    raise ValueError(f'{workdir}: no checkpoint to export')
+  return export(restored[0], config, path)

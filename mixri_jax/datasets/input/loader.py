@@ -34,7 +34,7 @@ import grain
 import grain.python as grain_python
 import numpy as np
 
-from mixri_jax.datasets.preparation import embedded, shards
+from mixri_jax.datasets.formats import shards
 from mixri_jax.datasets.input import augment
 from mixri_jax.files import FormatError, load_json
 
@@ -303,7 +303,7 @@ class LoaderIterator:
 
 
 class Loader:
-  """Batches of one split of a prepared dataset (config.data.dataset_dir, or the embedded synthetic one).
+  """Batches of one split of a prepared dataset (`dataset_dir`, by default config.data.dataset_dir).
 
   batch(step) -> {key: numpy array with leading axis batch_size // process_count} (keys BATCH_KEYS; see
   docs/DESIGN.md for shapes), computed in this process; iterate(start_step, state) yields batch(start_step),
@@ -316,10 +316,10 @@ class Loader:
     if config.batch_size % process_count:
       raise ValueError(f'batch_size {config.batch_size} is not divisible by {process_count} processes')
     self.num_workers = check_num_workers(config.data.num_workers)
-    if dataset_dir is None:
-      dataset_dir = config.data.dataset_dir
-      if not dataset_dir:
-        dataset_dir = embedded.ensure_synthetic(config)
+    dataset_dir = dataset_dir or config.data.dataset_dir
+    if not dataset_dir:
+      raise ValueError("config.data.dataset_dir is '' (the embedded data): the loader reads prepared data only; "
+                       'embedded.training_data(config) prepares it and names its folder')
     self.config, self.split, self.dataset_dir = config, split, dataset_dir
     self.process_index, self.process_count = process_index, process_count
     self.local_batch = config.batch_size // process_count

@@ -25,7 +25,7 @@ import tempfile
 from absl import logging
 
 from mixri_jax import refs
-from mixri_jax.datasets.preparation import shards
+from mixri_jax.datasets.formats import shards
 from mixri_jax.files import FormatError, copy_in, copy_out, exists, is_local, load_json, write_json
 from mixri_jax.mesh import Mesh
 

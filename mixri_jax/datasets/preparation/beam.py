@@ -30,7 +30,8 @@ import apache_beam as beam
 from apache_beam.metrics.metric import Metrics, MetricsFilter
 from apache_beam.options.pipeline_options import PipelineOptions
 
-from mixri_jax.datasets.preparation import prepare, shards
+from mixri_jax.datasets.formats import shards
+from mixri_jax.datasets.preparation import prepare
 from mixri_jax.files import FormatError
 from mixri_jax.user_errors import UserError
 

@@ -12,6 +12,9 @@ import dataclasses
 import hashlib
 import os
 
+import jax
+from jax.experimental import multihost_utils
+
 from mixri_jax.datasets.engine import bop_synthetic, scenes, synthetic
 from mixri_jax.datasets.preparation import prepare
 
@@ -120,6 +123,17 @@ def ensure_synthetic(config, progress=True):
     if not os.path.exists(os.path.join(out, split, 'index.json')):
       prepare.prepare_split(ensure_scenes(config, split, progress), out, config, split, progress=progress)
   return out
+
+
+def training_data(config, progress=True):
+  """The prepared training data of a run, before it starts (train.py and the demo call it; the trainer and its
+  loader read prepared data only): config.data.dataset_dir, or the embedded dataset (`ensure_synthetic`), made
+  by process 0 of a job while the others wait, and then found by each."""
+  if config.data.dataset_dir:
+    return config.data.dataset_dir
+  made = ensure_synthetic(config, progress) if jax.process_index() == 0 else None
+  multihost_utils.sync_global_devices('mixri_jax embedded data ready')
+  return made or ensure_synthetic(config, progress)
 
 
 def ensure_bop_test_set(config, progress=True):

@@ -21,7 +21,7 @@ from absl import logging
 from mixri_jax import correspond, refs
 from mixri_jax.datasets.preparation import banks as banks_lib
 from mixri_jax.datasets.formats import gso_1m, megapose_gso
-from mixri_jax.datasets.preparation import shards
+from mixri_jax.datasets.formats import shards
 from mixri_jax.files import FormatError, exists, is_local, load_json, remove, write_json
 from mixri_jax.geometry import camera
 from mixri_jax.geometry.crops import crop_query
