@@ -17,8 +17,9 @@ BOTTOM = {
 }
 # The middle layer: data, the BOP scorer, training and evaluation. Each imports any bottom unit and only the
 # middle units named here. Training and evaluation are siblings: neither imports the other.
-# `datasets` is four packages in a chain (docs/DESIGN.md): file formats <- the synthetic engine <- preparation
-# into shards <- the training input; `datasets` itself is their package and imports none of them.
+# `datasets` is four packages (docs/DESIGN.md): file formats <- the synthetic engine <- preparation into shards,
+# and the training input over the formats alone (it reads prepared data, never the renderer); `datasets` itself
+# is their package and imports none of them.
 MIDDLE = {
     'datasets': (),
     'datasets.formats': (),
