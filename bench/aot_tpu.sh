@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper configuration's train step compiled ahead of time for TPU slices (python -m mixri_jax.aot), on a
-# machine without TPUs: the BENCHMARKS.md section "TPU slices, compiled ahead of time". One JSON line per
+# machine without TPUs: the docs/BENCHMARKS.md section "TPU slices, compiled ahead of time". One JSON line per
 # compile goes to ${OUT:-bench/aot_tpu.jsonl}.
 #
 #   bash bench/aot_tpu.sh            # every case below, one after another (each compile takes minutes)

@@ -1,5 +1,5 @@
 """The train step's FLOPs counted on its jaxpr (train.step.train_step_flops) beside XLA's cost analysis of the
-unrolled lowering on this CPU, per sample, for each config named (BENCHMARKS.md, "On the software a GPU user
+unrolled lowering on this CPU, per sample, for each config named (docs/BENCHMARKS.md, "On the software a GPU user
 has"). Nothing compiles; each line is one JSON object.
 
   python bench/flops_vs_xla.py configs/tiny.py configs/cpu.py configs/paper.py

@@ -17,7 +17,7 @@ def get_config(arg=None):
   c.model.saf_iters = 1
   c.model.marq_iters = 1
   c.model.head_channels = 8
-  c.model.softargmax_radius = 2.0        # a 3 x 3 window: 5 cells span most of the 14 x 14 map (RESULTS.md)
+  c.model.softargmax_radius = 2.0        # a 3 x 3 window: 5 cells span most of the 14 x 14 map (docs/RESULTS.md)
   c.data.synthetic_objects = 60
   c.data.synthetic_images = 600
   c.data.synthetic_height = 240
@@ -35,18 +35,18 @@ def get_config(arg=None):
   c.optim.warmup_steps = 200
   c.optim.schedule = 'cosine'
   c.optim.grad_clip_norm = 1.0
-  c.batch_size = 4                        # more, smaller updates learn more in the hour (RESULTS.md)
+  c.batch_size = 4                        # more, smaller updates learn more in the hour (docs/RESULTS.md)
   c.total_steps = 4800
   c.log_every = 25
   c.checkpoint_every = 200
   c.keep_checkpoints = 24                 # all of them: the learning curve and the Table 4 budgets use them
   c.validate_every = 200
   c.test.num_refs = 8
-  c.test.num_points = 480                 # N at test time, chosen on the development sets (RESULTS.md); training: 120
+  c.test.num_points = 480                 # N at test time, chosen on the development sets (docs/RESULTS.md); training: 120
   c.test.ransac_reproj_px = 16.0          # chosen on a held-out BOP set of other objects (bench/accuracy/tune_cpu.sh)
-  c.test.ransac_iters = 1000              # chosen on the development sets (RESULTS.md); configs/paper.py: 200
+  c.test.ransac_iters = 1000              # chosen on the development sets (docs/RESULTS.md); configs/paper.py: 200
   # Deviations from the paper, chosen on LM-O's photographs and kept for not losing on the scans and the
-  # generated objects (RESULTS.md, "Real photographs with the benchmark's boxes"): the pose whose silhouette
+  # generated objects (docs/RESULTS.md, "Real photographs with the benchmark's boxes"): the pose whose silhouette
   # best matches the detection's mask, then 5 rounds fitting its silhouette to the mask.
   c.test.mask_choice = True
   c.test.silhouette_refine = 5

@@ -5,7 +5,7 @@ shapes. pretrained/cpu160.msgpack holds the shipped network fine-tuned at this s
   python eval.py --config configs/cpu160.py --params pretrained/cpu160.msgpack --dataset_dir BOP_DIR ...
 
 Trained with configs/cpu_mix.py:SCANS --config.image_size=160; slower to train and to evaluate than
-configs/cpu.py (RESULTS.md, "A larger crop").
+configs/cpu.py (docs/RESULTS.md, "A larger crop").
 """
 from configs import cpu
 

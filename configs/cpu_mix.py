@@ -6,13 +6,13 @@ SCANS is a folder of textured meshes in metres (one sub-folder or file per objec
 its "train" objects are used, and the last 6 of them validate). Half the objects of a scene are scans, half
 generated. The switches that bring scenes closer to photographs (a ground plane, shadows, specular highlights,
 the scans' textures on backgrounds, ground and distractors, query augmentations and camera degradations) are
-off: trained with all of them on, the network did worse on both development sets (RESULTS.md), so the recipe
+off: trained with all of them on, the network did worse on both development sets (docs/RESULTS.md), so the recipe
 keeps none. PHOTOREAL lists the values that run used.
-The network is configs/cpu.py's, so its parameters load under configs/cpu.py too (RESULTS.md).
+The network is configs/cpu.py's, so its parameters load under configs/cpu.py too (docs/RESULTS.md).
 """
 from configs import cpu
 
-# The realism switches as the run with all of them on used them (RESULTS.md): --config.data.FIELD=VALUE each.
+# The realism switches as the run with all of them on used them (docs/RESULTS.md): --config.data.FIELD=VALUE each.
 PHOTOREAL = {'synthetic_ground': 0.5, 'synthetic_shadows': True, 'synthetic_specular': 0.3,
              'synthetic_scan_textures': True, 'augment': True, 'sensor_augment': True}
 

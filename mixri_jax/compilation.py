@@ -1,5 +1,5 @@
 """JAX's persistent compilation cache for the entry points: a second evaluation, prediction or demo of the same
-shapes reads its executables from disk instead of compiling them again (BENCHMARKS.md, "Evaluation").
+shapes reads its executables from disk instead of compiling them again (docs/BENCHMARKS.md, "Evaluation").
 
 The cache lies in $MIXRI_JAX_COMPILATION_CACHE, by default $XDG_CACHE_HOME/mixri-jax/jax (~/.cache/...);
 MIXRI_JAX_COMPILATION_CACHE='' turns it off. JAX keys each entry by the computation, the compile options, the

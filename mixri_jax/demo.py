@@ -15,7 +15,7 @@ Each config has its own training directory, runs/demo-NAME, NAME the config file
 the overrides a resumed run may not change (train.loop.RESUME_MAY_CHANGE), so demos of different models never
 share checkpoints; running the same command again continues its training. The training budget is
 config.train_minutes, 20 minutes unless the command line sets it; 60 minutes is the whole cpu recipe
-(RESULTS.md), and 0 trains config.total_steps.
+(docs/RESULTS.md), and 0 trains config.total_steps.
 """
 import hashlib
 import json

@@ -41,7 +41,7 @@ def solve_pose(points, uv, occ_prob, K, tau_occ: float = 0.8, reproj_px: float =
 
   OpenCV's RANSAC draws its minimal samples from a generator of its own with a fixed seed, so a solve is a
   function of its inputs alone. With mostly wrong matches it is a sensitive one: the matches moved by float
-  rounding can give another pose (RESULTS.md, "How far one evaluation can be trusted").
+  rounding can give another pose (docs/RESULTS.md, "How far one evaluation can be trusted").
   """
   if refine not in REFINEMENTS:
     raise ValueError(f'refine: {refine!r} is not one of {REFINEMENTS}')

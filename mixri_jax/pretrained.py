@@ -14,7 +14,7 @@ sha256. Each is written whole or not at all, the JSON first: a failure never lea
 recorded (evaluate/network.restore_params over checkpoint_format), read-only: it may run beside the training
 that writes them. `load` checks the file against the model built from the config, and warns where the config's
 crop size is not the one the params were trained at (the network runs at any size, but does worse at another:
-RESULTS.md).
+docs/RESULTS.md).
 """
 import hashlib
 import json

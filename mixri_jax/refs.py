@@ -50,7 +50,7 @@ class RefBank:
 
     Depth is stored as uint16 in steps of (largest depth / 65535) -- micrometres for a table-top object, far
     below tau = 4 mm -- and the mask as packed bits. Deflate level 1: the zeros of the background are most of
-    what compresses, and higher levels buy little size for much more time (BENCHMARKS.md, rendering).
+    what compresses, and higher levels buy little size for much more time (docs/BENCHMARKS.md, rendering).
     """
     depth_step = max(float(self.depth.max()), 1e-6) / _DEPTH_LEVELS
     arrays = {

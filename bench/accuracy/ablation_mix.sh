@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One ablation arm of the mixed recipe, scored as RESULTS.md scores the shipped run: MixRI at S = 12 with
+# One ablation arm of the mixed recipe, scored as docs/RESULTS.md scores the shipped run: MixRI at S = 12 with
 # ground-truth boxes on the two development sets (VAL_SCANS: the validation scans' BOP set; the held-out
 # generated objects, seed 1), then at S = 8, 12, 24 on the two test sets with their CNOS detections (TEST_SCANS:
 # the test scans' BOP set; the embedded set, seed 0). The development figures are the ones to choose on; the

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # AR on the embedded novel-object BOP test set at every checkpoint in CKPTS (a run's checkpoints/ folder, or a
-# folder of copies of its checkpoints/<step> folders, see RESULTS.md) whose step is a multiple of EVERY
+# folder of copies of its checkpoints/<step> folders, see docs/RESULTS.md) whose step is a multiple of EVERY
 # (default 400): one eval.py --sweep step=... (one process: inputs checked, objects onboarded and the network
 # compiled once), then one JSON line per step into OUT. SEED=1 scores the held-out BOP set instead
 # (bench/accuracy/bop_set.sh).

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The evaluations behind RESULTS.md: a trained configs/cpu.py run (WORKDIR) on the embedded novel-object BOP
+# The evaluations behind docs/RESULTS.md: a trained configs/cpu.py run (WORKDIR) on the embedded novel-object BOP
 # test set, with the paper's test-time ablations (no retraining) and both baselines, through eval.py: each
 # group of settings is one eval.py --sweep (one process, the checkpoint read and the network compiled once),
 # which writes OUT/NAME/FIELD=VALUE/NAME_synth-test.csv per setting and OUT/NAME/NAME_synth-test.sweep.csv.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The evaluations behind RESULTS.md's tables for a trained run (WORKDIR, the configs/cpu.py network) on one BOP
+# The evaluations behind docs/RESULTS.md's tables for a trained run (WORKDIR, the configs/cpu.py network) on one BOP
 # set: MixRI, the retrieval baselines among the S references and among the 162 bank views, MixRI+ and the
 # oracle, at S = 8, 12 and 24, and the oracle with 1-8 px of noise. Each group is one eval.py --sweep (one
 # process: the checkpoint read and the network compiled once); OUT/NAME/SETTING/NAME_DSNAME-test.csv per

@@ -1,6 +1,6 @@
 """Poses the detection agrees with: the translation its box implies (test.box_translation) and the hypothesis
 whose silhouette best matches its mask (test.mask_choice). Both are test-time deviations from the paper, off in
-configs/paper.py (docs/PROTOCOL.md, "Pose"; RESULTS.md measures them on photographs).
+configs/paper.py (docs/PROTOCOL.md, "Pose"; docs/RESULTS.md measures them on photographs).
 
 - test.box_translation: a PnP pose keeps its rotation and takes the translation of the box
   (methods.box_translation: the object's origin on the ray through the crop centre, at the distance at which it

@@ -11,7 +11,7 @@ cuDNN's fused attention is a fourth, explicit choice (`model.attention='cudnn'`,
 Every operation takes the resolved name ('xla' or 'cpu'), so a module never guesses the platform itself, and
 `tests/test_kernels.py` checks the two paths against each other on the whole model, values and gradients.
 
-Why the CPU kernels exist (BENCHMARKS.md has the measurements):
+Why the CPU kernels exist (docs/BENCHMARKS.md has the measurements):
 - Convolution kernel gradient. XLA:CPU computes it as another convolution that treats the batch as channels,
   which its convolution library runs far below its matmul rate. Here tap (i, j) of the gradient is
   g^T @ (the input pixels that tap reads), one [C_out, B H' W'] x [B H' W', C_in] matmul per tap.

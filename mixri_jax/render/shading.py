@@ -88,7 +88,7 @@ def albedo(mesh: Mesh, face: np.ndarray, b1: np.ndarray, b2: np.ndarray) -> np.n
   weights in steps of 1/32 texel) and texture coordinates wrap (repeat).
   """
   attributes = face_attributes(mesh)
-  # np.take: its row gathers beat fancy indexing (BENCHMARKS.md, rendering).
+  # np.take: its row gathers beat fancy indexing (docs/BENCHMARKS.md, rendering).
   values = np.take(attributes.corner0, face, axis=0) + \
       b1[:, None].astype(np.float32) * np.take(attributes.edge1, face, axis=0) + \
       b2[:, None].astype(np.float32) * np.take(attributes.edge2, face, axis=0)

@@ -69,7 +69,7 @@ def compiler_options(platform: str, deterministic_gpu: bool = False) -> dict:
   On CPU, XLA's default scheduler orders the program for concurrency and keeps many more buffers alive than
   the step needs (the forward's activations and, in the backward, the per-tap input windows of the CPU
   convolution kernel, mixri_jax/model/kernels.py). Its memory-optimised scheduler keeps far fewer at the same
-  speed (BENCHMARKS.md, "Train step").
+  speed (docs/BENCHMARKS.md, "Train step").
 
   On GPU, some reductions (atomics in scatter-adds, autotuned convolution and matmul algorithms) may sum in a
   different order from run to run; `deterministic_gpu` (config.deterministic_gpu) turns on XLA's

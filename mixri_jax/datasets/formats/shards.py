@@ -29,7 +29,7 @@ from mixri_jax.files import FormatError, atomic_path, atomic_write, exists, is_l
 RECORDS, NPY = '.array_record', '.npy'
 SHARD_FORMATS = (RECORDS, NPY)
 # Each record is compressed alone (group_size 1: a read inflates one sample). zstd level 1 was chosen by
-# measurement over uncompressed, snappy, zstd 1/3 and brotli (BENCHMARKS.md, "Prepared shards").
+# measurement over uncompressed, snappy, zstd 1/3 and brotli (docs/BENCHMARKS.md, "Prepared shards").
 COMPRESSION = 'zstd:1'
 
 KEY_LENGTH = 32  # bytes of a scene key kept in a sample, for messages
@@ -78,7 +78,7 @@ def bank_views_path(root, obj_id):
 def views_dtype(image_size):
   """One reference view as stored for random access: rgb [R, R, 3] uint8, depth [R, R] float32 metres (0 =
   background, so the mask is depth > 0), K [3, 3], T_m2c [4, 4] float32. Reading S views of a bank touches
-  only those S records, where the compressed .npz must be inflated whole (its cost: BENCHMARKS.md, data engine)."""
+  only those S records, where the compressed .npz must be inflated whole (its cost: docs/BENCHMARKS.md, data engine)."""
   R = image_size
   return np.dtype([('rgb', np.uint8, (R, R, 3)), ('depth', np.float32, (R, R)), ('K', np.float32, (3, 3)),
                    ('T_m2c', np.float32, (4, 4))])
