@@ -4,8 +4,9 @@
   XLA_FLAGS=--xla_force_host_platform_device_count=4 python bench/bench_train.py --config configs/cpu.py
 
 The step is the trainer's own (`jit_train_step` over the data mesh, state donated) on a fixed random batch in
-the Batch contract's shapes (tests/random_batch.py), so data loading is not timed. FLOPs come from XLA's cost
-analysis of the compiled step, the peak memory per device from its memory analysis (arguments + outputs -
+the Batch contract's shapes (tests/random_batch.py), so data loading is not timed. FLOPs are counted on the
+step's jaxpr (train.step.train_step_flops, mixri_jax/flops.py: every backend, a scanned mixer's body once per
+iteration), the peak memory per device from its memory analysis (arguments + outputs -
 donated + temporaries). The last line printed is one JSON object.
 """
 import functools
