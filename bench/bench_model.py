@@ -25,9 +25,7 @@ from bench.timing import compiled_stats, machine, matmul_peak, seconds_per_call 
 from mixri_jax.batch import MODEL_INPUTS  # noqa: E402
 from mixri_jax.model import MixRI  # noqa: E402
 from mixri_jax.train import distributed  # noqa: E402
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from mixri_jax.train.state import init_train_state  # noqa: E402
-from mixri_jax.train.step import jit_train_step, mixri_loss_fn  # noqa: E402
+from mixri_jax.train.step import recipe  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', 'configs/paper.py', 'Experiment config file.', lock_config=True)
 _BATCH = flags.DEFINE_integer('batch', 2, 'Samples per call.')
@@ -79,12 +77,9 @@ def main(argv):
 
   if _TRAIN.value:
     # The trainer's own step (train/step.py: its loss, AdamW with its schedule, its XLA options), on one device.
-    schedule = learning_rate_schedule(config.optim, config.total_steps)
-    optimizer = make_optimizer(config.optim, schedule)
-    state = init_train_state(model, optimizer, config, jax.random.PRNGKey(0), params)
-    step = jit_train_step(distributed.data_mesh(jax.devices()[:1]), mixri_loss_fn(model, config), optimizer,
-                          schedule, config.deterministic_gpu)
-    step = step.lower(state, batch).compile()
+    parts = recipe(config)
+    state = parts.init(jax.random.PRNGKey(0), params)
+    step = parts.jit_step(distributed.data_mesh(jax.devices()[:1])).lower(state, batch).compile()
     held = [state]  # the step donates its state: each call takes the one the previous call returned
 
     def one_step():

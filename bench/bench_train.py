@@ -9,7 +9,6 @@ step's jaxpr (train.step.train_step_flops, mixri_jax/flops.py: every backend, a 
 iteration), the peak memory per device from its memory analysis (arguments + outputs -
 donated + temporaries). The last line printed is one JSON object.
 """
-import functools
 import json
 import os
 import statistics
@@ -24,11 +23,9 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, 'tests')]
 
 import jax  # noqa: E402  (after the path set-up, so the repository's package is found without installing)
 
-from mixri_jax.model import MixRI, kernels  # noqa: E402
+from mixri_jax.model import kernels  # noqa: E402
 from mixri_jax.train import distributed  # noqa: E402
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from mixri_jax.train.state import init_train_state  # noqa: E402
-from mixri_jax.train.step import jit_train_step, mixri_loss_fn, train_step_flops  # noqa: E402
+from mixri_jax.train.step import recipe  # noqa: E402
 from random_batch import random_batch  # noqa: E402  (the model tests' batches: valid, and learnable)
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file.', lock_config=True)
@@ -59,20 +56,15 @@ def main(argv):
   distributed.check_batch_size(batch_size, mesh)
   peak = matmul_peak_gflops(_PEAK_SIZE.value, _PEAK_DTYPE.value)
 
-  model = MixRI(config.model)
-  schedule = learning_rate_schedule(config.optim, config.total_steps)
-  optimizer = make_optimizer(config.optim, schedule)
-  init = jax.jit(functools.partial(init_train_state, model, optimizer, config),
-                 out_shardings=distributed.replicated(mesh))
-  state = init(jax.random.PRNGKey(config.seed))
+  parts = recipe(config)
+  state = jax.jit(parts.init, out_shardings=distributed.replicated(mesh))(jax.random.PRNGKey(config.seed))
   batch = distributed.global_batch(random_batch(config, batch_size), mesh)
 
   start = time.perf_counter()
-  step = jit_train_step(mesh, mixri_loss_fn(model, config), optimizer, schedule)
-  compiled = step.lower(state, batch).compile()
+  compiled = parts.jit_step(mesh).lower(state, batch).compile()
   compile_s = time.perf_counter() - start
   # FLOPs of the whole step: its matmuls and convolutions, counted on the jaxpr (mixri_jax/flops.py).
-  flops = train_step_flops(config, optimizer, schedule, state, batch)
+  flops = parts.flops(state, batch)
   memory = compiled.memory_analysis()   # None where the backend's plugin has no memory analysis
   # Peak of one device's buffers: inputs and outputs (the donated state counted once) plus XLA's temporaries.
   peak_bytes = None if memory is None else (memory.argument_size_in_bytes + memory.output_size_in_bytes

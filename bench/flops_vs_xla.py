@@ -14,10 +14,7 @@ sys.path[:0] = [ROOT, os.path.join(ROOT, 'tests')]
 import jax  # noqa: E402
 
 from mixri_jax.config import load_config  # noqa: E402
-from mixri_jax.model import MixRI  # noqa: E402
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from mixri_jax.train.state import init_train_state  # noqa: E402
-from mixri_jax.train.step import mixri_loss_fn, train_step, train_step_flops  # noqa: E402
+from mixri_jax.train.step import recipe  # noqa: E402
 from random_batch import random_batch  # noqa: E402
 
 BATCH = 2
@@ -28,18 +25,12 @@ def main(paths):
     row = {'config': path}
     for iterations in ('unroll', 'scan'):
       config = load_config(path, {'model.iterations': iterations, 'model.kernels': 'xla'})
-      schedule = learning_rate_schedule(config.optim, config.total_steps)
-      optimizer = make_optimizer(config.optim, schedule)
+      parts = recipe(config)
       batch = random_batch(config, batch_size=BATCH)
-      state = jax.eval_shape(lambda key: init_train_state(MixRI(config.model), optimizer, config, key),
-                             jax.random.PRNGKey(0))
-      row[f'jaxpr_gflop_per_sample_{iterations}'] = train_step_flops(config, optimizer, schedule, state,
-                                                                     batch) / BATCH / 1e9
+      state = jax.eval_shape(parts.init, jax.random.PRNGKey(0))
+      row[f'jaxpr_gflop_per_sample_{iterations}'] = parts.flops(state, batch) / BATCH / 1e9
       if iterations == 'unroll':   # XLA counts a loop body once: only the unrolled lowering compares
-        loss_fn = mixri_loss_fn(MixRI(config.model), config)
-        step = lambda state, batch: train_step(state, batch, loss_fn=loss_fn, optimizer=optimizer,
-                                               schedule=schedule)
-        xla = jax.jit(step).lower(state, batch).cost_analysis()['flops']
+        xla = jax.jit(parts.step).lower(state, batch).cost_analysis()['flops']
         row['xla_gflop_per_sample_unroll'] = xla / BATCH / 1e9
     print(json.dumps(row), flush=True)
 

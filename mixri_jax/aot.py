@@ -25,7 +25,6 @@ os.environ.setdefault('TPU_WORKER_HOSTNAMES', 'localhost')
 # (a sweep and the tests, say) may run at once.
 os.environ.setdefault('ALLOW_MULTIPLE_LIBTPU_LOAD', '1')
 
-import functools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import re  # noqa: E402
@@ -40,13 +39,11 @@ from mixri_jax import batch as batch_lib  # noqa: E402
 from mixri_jax import flops as flop_count  # noqa: E402
 from mixri_jax import user_errors  # noqa: E402
 from mixri_jax.config import check_values  # noqa: E402
-from mixri_jax.model import MixRI, kernels  # noqa: E402
+from mixri_jax.model import kernels  # noqa: E402
 from mixri_jax.refine.network import init_variables, input_channels  # noqa: E402
 from mixri_jax.train import distributed  # noqa: E402
 from mixri_jax.train import refiner as refiner_training  # noqa: E402
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer  # noqa: E402
-from mixri_jax.train.state import init_train_state  # noqa: E402
-from mixri_jax.train.step import jit_train_step, mixri_loss_fn, train_step_flops  # noqa: E402
+from mixri_jax.train.step import recipe  # noqa: E402
 
 GIB = 2 ** 30
 # Per chip, from Google Cloud's TPU datasheets: HBM, dense bf16 peak, inter-chip interconnect (ICI).
@@ -122,23 +119,20 @@ def compile_train_step(config, devices, global_batch: int):
   if global_batch <= 0 or global_batch % mesh.devices.size:
     raise ValueError(f'--global_batch {global_batch} does not split over the {mesh.devices.size} chips of the '
                      f'topology; pick a positive multiple of {mesh.devices.size}')
-  model = MixRI(config.model)
-  schedule = learning_rate_schedule(config.optim, config.total_steps)
-  optimizer = make_optimizer(config.optim, schedule)
-  abstract_state = jax.eval_shape(functools.partial(init_train_state, model, optimizer, config),
-                                  jax.random.PRNGKey(0))
+  parts = recipe(config)
+  abstract_state = jax.eval_shape(parts.init, jax.random.PRNGKey(0))
   with_sharding = lambda tree, sharding: jax.tree.map(
       lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding), tree)
   state = with_sharding(abstract_state, distributed.replicated(mesh))
   batch = with_sharding(batch_lib.train_batch_shapes(config, global_batch), distributed.data_sharded(mesh))
-  step = jit_train_step(mesh, mixri_loss_fn(model, config), optimizer, schedule)
+  step = parts.jit_step(mesh)
   start, cpu_start = time.perf_counter(), time.process_time()
   try:
     compiled = step.lower(state, batch).compile()
   except jax.errors.JaxRuntimeError as error:
     compiled = _out_of_memory(error, state, batch, mesh.devices.size)
   compile_s = {'wall': time.perf_counter() - start, 'cpu': time.process_time() - cpu_start}
-  flops = train_step_flops(config, optimizer, schedule, abstract_state, batch)
+  flops = parts.flops(abstract_state, batch)
   return compiled, compile_s, flops
 
 

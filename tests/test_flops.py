@@ -7,10 +7,7 @@ import pytest
 
 from mixri_jax import flops
 from mixri_jax.config import load_config
-from mixri_jax.model import MixRI
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from mixri_jax.train.state import init_train_state
-from mixri_jax.train.step import mixri_loss_fn, train_step, train_step_flops
+from mixri_jax.train.step import recipe
 from random_batch import random_batch
 
 
@@ -36,25 +33,19 @@ def test_a_scan_counts_its_body_once_per_iteration_and_a_cond_its_larger_branch(
 def _step_and_inputs(overrides):
   config = load_config('configs/tiny.py', {'model.kernels': 'xla', 'model.mixer_iters': 2, 'model.sap_iters': 2,
                                            **overrides})
-  schedule = learning_rate_schedule(config.optim, config.total_steps)
-  optimizer = make_optimizer(config.optim, schedule)
-  batch = random_batch(config, batch_size=2)
-  state = jax.eval_shape(lambda key: init_train_state(MixRI(config.model), optimizer, config, key),
-                         jax.random.key(0))
-  return config, optimizer, schedule, state, batch
+  parts = recipe(config)
+  return parts, jax.eval_shape(parts.init, jax.random.key(0)), random_batch(config, batch_size=2)
 
 
 def test_the_train_step_count_is_the_same_scanned_or_unrolled_and_near_xlas_cost_analysis(monkeypatch):
-  unrolled = _step_and_inputs({'model.iterations': 'unroll'})
-  config, optimizer, schedule, state, batch = unrolled
-  loss_fn = mixri_loss_fn(MixRI(config.model), config)
-  step = lambda state, batch: train_step(state, batch, loss_fn=loss_fn, optimizer=optimizer, schedule=schedule)
-  xla_flops = jax.jit(step).lower(state, batch).cost_analysis()['flops']
+  parts, state, batch = _step_and_inputs({'model.iterations': 'unroll'})
+  xla_flops = jax.jit(parts.step).lower(state, batch).cost_analysis()['flops']
   # The CUDA plugin's client returns no cost analysis: the count must not need one.
   monkeypatch.setattr(jax.stages.Lowered, 'cost_analysis', lambda self: None)
   monkeypatch.setattr(jax.stages.Compiled, 'cost_analysis', lambda self: None)
-  count = train_step_flops(*unrolled)
-  assert count == train_step_flops(*_step_and_inputs({'model.iterations': 'scan'}))
+  count = parts.flops(state, batch)
+  scanned, scanned_state, scanned_batch = _step_and_inputs({'model.iterations': 'scan'})
+  assert count == scanned.flops(scanned_state, scanned_batch)
   # XLA also counts element-wise work (a few percent here): within 10%, which a forgotten backward or a loop
   # counted once (a third, a half of the count) would leave far behind.
   assert count == pytest.approx(xla_flops, rel=0.1)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mixri_jax.config import load_config
-from mixri_jax.train import loop
+from mixri_jax.train import loop, step
 from mixri_jax.train.metrics import read_metrics
 from random_batch import random_batch
 
@@ -63,7 +63,7 @@ class _Batches:
 
 
 def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-  monkeypatch.setattr(loop, 'MixRI', _PointModel)
+  monkeypatch.setattr(step, 'MixRI', _PointModel)  # the model of step.recipe, which the loop builds on
   monkeypatch.setattr(loop, 'Loader', _PoisonedLoader)
   config = load_config(os.path.join(os.path.dirname(__file__), '..', 'configs', 'tiny.py'),
                        {'data.dataset_dir': str(tmp_path / 'unused'), 'total_steps': 8, 'checkpoint_every': 2,

@@ -6,11 +6,8 @@ import pytest
 
 from mixri_jax.config import load_config
 from mixri_jax.datasets.input.loader import DEVICE_KEYS
-from mixri_jax.model import MixRI
 from mixri_jax.train import distributed
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from mixri_jax.train.state import init_train_state
-from mixri_jax.train.step import jit_train_step, mixri_loss_fn
+from mixri_jax.train.step import recipe
 from random_batch import random_batch
 
 pytestmark = pytest.mark.slow  # 100 train steps
@@ -26,13 +23,11 @@ def test_the_train_step_fits_one_batch():
   32 a few points keep a wrong heatmap mode for more than 100 steps."""
   config = load_config(os.path.join(ROOT, 'configs', 'tiny.py'), {'model.dim': 64, 'model.num_heads': 4,
                                                                   'optim.schedule': 'constant'})
-  model = MixRI(config.model)
-  schedule = learning_rate_schedule(config.optim, config.total_steps)
-  optimizer = make_optimizer(config.optim, schedule)
-  step = jit_train_step(distributed.data_mesh(), mixri_loss_fn(model, config), optimizer, schedule)
+  parts = recipe(config)
+  step = parts.jit_step(distributed.data_mesh())
   batch = {key: value for key, value in random_batch(config, config.batch_size, occluded_fraction=0.1).items()
            if key in DEVICE_KEYS}
-  state = jax.jit(lambda rng: init_train_state(model, optimizer, config, rng))(jax.random.PRNGKey(config.seed))
+  state = jax.jit(parts.init)(jax.random.PRNGKey(config.seed))
   history = []
   for _ in range(100):
     state, metrics = step(state, batch)

@@ -1,7 +1,6 @@
 """`train_and_validate(config, workdir, dataset_dir)`: the training run (docs/TRAINING.md), from a fresh start or from its last
 checkpoint, with metrics, validation, a progress bar and a guard against non-finite losses."""
 import contextlib
-import functools
 import json
 import time
 
@@ -15,14 +14,12 @@ from tqdm import tqdm
 
 from mixri_jax.config import check_values, differences, upgrade_recorded
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
-from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.metrics import MetricsWriter
-from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
-from mixri_jax.train.state import TrainState, init_train_state
+from mixri_jax.train.state import TrainState
 from mixri_jax.train.workdir_lock import WorkdirLock, WorkdirLocked
 from mixri_jax.user_errors import UserError
-from mixri_jax.train.step import jit_eval_step, jit_train_step, mixri_loss_fn
+from mixri_jax.train.step import Recipe, jit_eval_step, recipe
 
 
 class NonFiniteError(UserError, FloatingPointError):
@@ -160,12 +157,8 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_
     raise refused or WorkdirLocked(f'{workdir}: process 0 could not take the lock (its log says who holds it)')
   try:
     check_resume_config(config, workdir)
-    model = MixRI(config.model)
-    schedule = learning_rate_schedule(config.optim, config.total_steps)
-    optimizer = make_optimizer(config.optim, schedule)
-    loss_fn = mixri_loss_fn(model, config)
-    init = jax.jit(functools.partial(init_train_state, model, optimizer, config),
-                   out_shardings=distributed.replicated(mesh))
+    parts = recipe(config)
+    init = jax.jit(parts.init, out_shardings=distributed.replicated(mesh))
     abstract = _abstract_state(mesh, init, config.seed)
     manager = checkpoints.make_manager(workdir, config.keep_checkpoints)
     try:
@@ -174,8 +167,8 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_
         temporary = workdir / 'config.json.tmp'
         temporary.write_text(config.to_json_best_effort(indent=2))
         temporary.replace(workdir / 'config.json')
-      return _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, loss_fn,
-                    optimizer, schedule, is_main, on_validation)
+      return _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts,
+                    is_main, on_validation)
     finally:
       checkpoints.wait(manager)
       manager.close()
@@ -225,8 +218,8 @@ def _validation(config, eval_step, params, val_loader, mesh, step, on_validation
   return scores
 
 
-def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, loss_fn, optimizer,
-           schedule, is_main, on_validation=None):
+def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts: Recipe,
+           is_main, on_validation=None):
   """The loop proper, from `state` (whose step is `next_batch`) and the data iterator state saved with it, to
   `config.total_steps`."""
   start_step, total = int(state.step), config.total_steps
@@ -235,12 +228,12 @@ def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_ba
     return state
   writer = MetricsWriter(workdir, start_step, enabled=is_main, tensorboard=config.tensorboard)
   train_loader, val_loader = _loaders(config, dataset_dir)
-  eval_step = jit_eval_step(mesh, loss_fn)
+  eval_step = jit_eval_step(mesh, parts.loss_fn)
   with contextlib.closing(train_loader.iterate(next_batch, iterator)) as batches, contextlib.closing(writer):
     batch = _to_device(next(batches), mesh)
     # Compiled ahead of the loop, so that the first logged rates and the bar's ETA measure training only.
     compile_start = time.perf_counter()
-    train_step = jit_train_step(mesh, loss_fn, optimizer, schedule, config.deterministic_gpu)
+    train_step = parts.jit_step(mesh)
     train_step = train_step.lower(state, batch).compile()
     logging.info('train step compiled in %.1f s', time.perf_counter() - compile_start)
     with tqdm(total=total, initial=start_step, unit='step', disable=not is_main, dynamic_ncols=True) as bar:

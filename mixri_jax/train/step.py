@@ -3,6 +3,7 @@
 The step only maps (state, global batch) to (next state, metrics): no logging, no host callbacks, no NaN checks
 (those live in the loop, outside jit), so the same function runs on one CPU or on every device of every host.
 """
+import dataclasses
 from typing import Callable
 
 import jax
@@ -14,7 +15,8 @@ from mixri_jax import flops
 from mixri_jax.losses import mixri_loss
 from mixri_jax.model import MixRI
 from mixri_jax.train.distributed import data_sharded, replicated
-from mixri_jax.train.state import TrainState
+from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
+from mixri_jax.train.state import TrainState, init_train_state
 
 # loss_fn(params, batch) -> (scalar loss, {name: scalar}): the only thing the step knows about the model.
 LossFn = Callable[..., tuple[jax.Array, dict]]
@@ -80,6 +82,42 @@ def compiler_options(platform: str, deterministic_gpu: bool = False) -> dict:
   if platform == 'gpu' and deterministic_gpu:
     return {'xla_gpu_deterministic_ops': True}
   return {}
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+  """What a MixRI train step is made of, built from a config in this one place (`recipe`): the model, the
+  learning-rate schedule, the optimiser and the loss. train.py's loop, aot.py, the benchmarks and the tests
+  build their steps and states from it."""
+  config: ml_collections.ConfigDict
+  model: MixRI
+  schedule: optax.Schedule
+  optimizer: optax.GradientTransformation
+  loss_fn: LossFn
+
+  def init(self, rng, params=None) -> TrainState:
+    """The state at step 0 (`init_train_state`): fresh params from `rng`, or `params`."""
+    return init_train_state(self.model, self.optimizer, self.config, rng, params)
+
+  def step(self, state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    """`train_step` of this recipe, unjitted."""
+    return train_step(state, batch, loss_fn=self.loss_fn, optimizer=self.optimizer, schedule=self.schedule)
+
+  def jit_step(self, mesh: Mesh):
+    """`jit_train_step` of this recipe over `mesh`, with the config's XLA options."""
+    return jit_train_step(mesh, self.loss_fn, self.optimizer, self.schedule, self.config.deterministic_gpu)
+
+  def flops(self, state, batch: dict) -> float:
+    """FLOPs of one step on the global `batch` (`train_step_flops`)."""
+    return train_step_flops(self.config, self.optimizer, self.schedule, state, batch)
+
+
+def recipe(config: ml_collections.ConfigDict) -> Recipe:
+  """The train step's parts for `config`: MixRI(config.model), the schedule of config.optim over
+  config.total_steps, its AdamW and the paper's loss."""
+  model = MixRI(config.model)
+  schedule = learning_rate_schedule(config.optim, config.total_steps)
+  return Recipe(config, model, schedule, make_optimizer(config.optim, schedule), mixri_loss_fn(model, config))
 
 
 def jit_train_step(mesh: Mesh, loss_fn: LossFn, optimizer: optax.GradientTransformation,
