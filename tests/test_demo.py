@@ -20,6 +20,8 @@ from mixri_jax import checkpoint_format, demo, pretrained
 from mixri_jax.config import load_config
 from mixri_jax.evaluate.network import init_params
 from mixri_jax.model import MixRI
+from mixri_jax.refine import params as refiner_params
+from mixri_jax.refine.network import init_variables
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
 
@@ -146,7 +148,7 @@ def _tiny(data, **overrides):
 
 
 @pytest.mark.slow  # trains the tiny config twice
-@pytest.mark.usefixtures('fast_compiles')  # compile-bound: two tiny trainings and six evaluations
+@pytest.mark.usefixtures('fast_compiles')  # compile-bound: two tiny trainings and seven evaluations
 def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_model_has_its_own_workdir(
     tmp_path, monkeypatch, capsys):
   monkeypatch.chdir(tmp_path)
@@ -166,8 +168,12 @@ def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_mode
                                                f'{os.path.join("runs", "demo-tiny", "example")} --config '
                                                'configs/tiny.py --workdir runs/demo-tiny')
 
-  # The exported checkpoint, dropped in place, is evaluated without training, to the same scores.
+  # The exported checkpoint, dropped in place, is evaluated without training, to the same scores; a refiner
+  # shipped for the config (pretrained/refiner-tiny.msgpack) adds the refined row.
   pretrained.export('runs/demo-tiny', config, shipped, 'configs/tiny.py', overrides)
+  monkeypatch.setattr(pretrained, 'DIRECTORY', str(tmp_path / 'pretrained'))
+  refiner_params.save(str(tmp_path / 'pretrained' / 'refiner-tiny.msgpack'), init_variables(config.refiner),
+                      {'refiner': refiner_params.refiner_fields(config.refiner)})
   config, _ = _tiny(data)
   steps = sorted(os.listdir(tmp_path / 'runs' / 'demo-tiny' / 'checkpoints'))
   shipped_rows = demo.run(config, 'configs/tiny.py', overrides, params_path=shipped, out=str(tmp_path / 'shipped'),
@@ -175,9 +181,14 @@ def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_mode
   printed = capsys.readouterr().out
   assert 'no shipped parameters' not in printed and 'params: pretrained/tiny.msgpack (step 2' in printed
   assert sorted(os.listdir(tmp_path / 'runs' / 'demo-tiny' / 'checkpoints')) == steps
-  assert [s['AR'] for _, s in shipped_rows] == [s['AR'] for _, s in trained]
+  assert [s['AR'] for _, s in shipped_rows[:3]] == [s['AR'] for _, s in trained]
+  refined_label = f'MixRI + refiner ({config.test.refiner_iterations} it.)'
+  assert [label for label, _ in shipped_rows][3:] == [refined_label]
+  assert 0 <= shipped_rows[3][1]['AR'] <= 1 and any(line.startswith(refined_label) for line in printed.splitlines())
 
-  # Another model: its own workdir, where one shared runs/demo used to refuse the first one's checkpoints.
+  # Another model: its own workdir, where one shared runs/demo used to refuse the first one's checkpoints. Its
+  # evaluation is the one above: left out here.
+  monkeypatch.setattr(demo, 'evaluate_methods', lambda *args, **kwargs: [])
   config, overrides = _tiny(data, **{'model.dim': 16})
   demo.run(config, 'configs/tiny.py', overrides, train=True, params_path=shipped, progress=False)
   other = f'demo-{demo.demo_name("configs/tiny.py", overrides)}'

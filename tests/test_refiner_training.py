@@ -110,3 +110,26 @@ def test_a_fresh_refiner_starts_near_the_identity_update():
   outputs = Refiner(config.refiner).apply(state.params, inputs.astype(np.float32))
   np.testing.assert_allclose(outputs, np.tile(refiner_training.IDENTITY_UPDATE, (2, 1)), atol=0.05)
   assert np.abs(np.asarray(outputs) - refiner_training.IDENTITY_UPDATE).max() > 0  # the head's weights are not zero
+
+
+FIT, FIT_STEPS = 2, 100
+
+
+def test_the_training_step_fits_one_fixed_batch(source):
+  """The step of train_refiner.py, on the same 2 draws every step at one iteration: the loss falls at least
+  FIT-fold in FIT_STEPS steps. Over seeds 0-3 it fell 4.3- to 14.7-fold (AMD EPYC, 2 cores): the bound is 2.1
+  times below the worst seed; a step that dropped its gradients, a wrong sign or a frozen network stays near
+  1-fold."""
+  config = _config(source, FIT_STEPS)
+  config.refiner_train.iterations, config.refiner_train.warmup_steps = 1, 5
+  samples = refiner_training.Samples(source, config, progress=False)
+  fixed = samples.draw(0)
+  samples.draw = lambda step: fixed
+  optimizer = refiner_training.make_optimizer(config)
+  state = refiner_training.initial_state(config, optimizer)
+  grad_fn, update = refiner_training.make_grad_fn(config), refiner_training.make_update(optimizer)
+  losses = []
+  for _ in range(FIT_STEPS):
+    state, loss = refiner_training.train_step(state, samples, grad_fn, update, config)
+    losses.append(loss)
+  assert np.mean(losses[-5:]) <= losses[0] / FIT, losses[::10]

@@ -2,6 +2,7 @@
 same command: it ends as if never stopped, bitwise (the helpers and the reference run: tests/train_runs.py)."""
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -46,16 +47,15 @@ def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(trai
   assert os.path.isdir(os.path.join(workdir, 'checkpoints_unreadable', str(runs.STEPS)))
 
 
-def test_a_time_bounded_run_saves_and_the_same_command_continues_it(train_reference, train_cache, tmp_path):
+def test_runs_stopped_by_time_and_at_a_step_are_each_the_start_of_the_long_run(train_reference, train_cache, tmp_path):
+  """Out of time after its first step, the run saves; the same command with stop_at_step continues it and stops at
+  that step, saving; the same command without a limit ends where the reference does."""
   workdir = str(tmp_path)
   log = runs.train(workdir, train_cache, '--config.train_minutes=1e-9')  # out of time after its first step
   assert 'train_minutes' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', '1'))
+  log = runs.train(workdir, train_cache, f'--config.stop_at_step={runs.STEPS - 1}')
+  assert re.search(r'resuming from step 1$', log, re.M) and 'stop_at_step' in log
+  assert os.path.isdir(os.path.join(workdir, 'checkpoints', str(runs.STEPS - 1)))
+  assert runs.losses(workdir) == train_reference[1][:runs.STEPS - 1]
   runs.train(workdir, train_cache)
   assert runs.losses(workdir) == train_reference[1]
-
-
-def test_a_run_stopped_at_a_step_is_the_start_of_the_long_run(train_reference, train_cache, tmp_path):
-  workdir = str(tmp_path)
-  log = runs.train(workdir, train_cache, f'--config.stop_at_step={runs.STEPS - 1}')
-  assert 'stop_at_step' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', str(runs.STEPS - 1)))
-  assert runs.losses(workdir) == train_reference[1][:runs.STEPS - 1]

@@ -4,12 +4,13 @@ helpers and the reference run: tests/train_runs.py)."""
 import json
 import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import train_runs as runs
+from mixri_jax import pretrained
+from mixri_jax.config import load_config
 
 pytestmark = pytest.mark.slow  # trains the tiny config in subprocesses (devices, hosts, fine-tuning)
 
@@ -46,11 +47,8 @@ def test_two_processes_give_the_losses_of_one(train_reference, train_cache, tmp_
 
 
 def test_a_run_fine_tuned_from_exported_params_starts_from_them(train_reference, train_cache, tmp_path):
-  params = str(tmp_path / 'tiny.msgpack')
-  done = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', runs.FLAGS[1],
-                         f'--workdir={train_reference[0]}', f'--out={params}'], env=runs.env(train_cache),
-                        cwd=runs.ROOT, capture_output=True, text=True, timeout=600)
-  assert done.returncode == 0, done.stderr[-3000:]
+  params = str(tmp_path / 'tiny.msgpack')  # exported here; its command line: tests/test_demo.py
+  pretrained.export(train_reference[0], load_config(runs.FLAGS[1]), params, runs.FLAGS[1])
   workdir = str(tmp_path / 'run')
   runs.train(workdir, train_cache, *runs.SHORT, f'--config.init_params={params}')
   # The same batches as the reference's first 5 steps, seen by the reference's trained parameters: lower losses.

@@ -72,7 +72,8 @@ def _start(config, manager, init, abstract, init_params=None) -> tuple[TrainStat
   iterator = IteratorState()
   restored = checkpoints.restore_latest(manager, abstract, iterator)
   if restored is None:
-    return init(jax.random.PRNGKey(config.seed), init_params), 0, iterator
+    key = jax.random.PRNGKey(config.seed)  # init(key) reuses the trace of _abstract_state's eval_shape
+    return (init(key) if init_params is None else init(key, init_params)), 0, iterator
   logging.info('resuming from step %d', int(restored[0].step))
   return (*restored, iterator)
 
