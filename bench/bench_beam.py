@@ -28,7 +28,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from mixri_jax.datasets.engine import scenes, synthetic  # noqa: E402
 from mixri_jax.datasets.formats import megapose_gso, records  # noqa: E402
 from mixri_jax.files import load_json  # noqa: E402
-from mixri_jax.datasets.preparation import beam, prepare, shards  # noqa: E402
+from mixri_jax.datasets.formats import shards  # noqa: E402
+from mixri_jax.datasets.preparation import beam, prepare  # noqa: E402
 from bench.timing import machine  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file.', lock_config=True)

@@ -24,7 +24,8 @@ from ml_collections import config_flags
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from mixri_jax.datasets.engine import scenes, synthetic  # noqa: E402
-from mixri_jax.datasets.preparation import prepare, shards  # noqa: E402
+from mixri_jax.datasets.formats import shards  # noqa: E402
+from mixri_jax.datasets.preparation import prepare  # noqa: E402
 from mixri_jax.datasets.input import loader  # noqa: E402
 from bench.timing import tree_cpu_seconds  # noqa: E402
 

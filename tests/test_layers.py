@@ -131,3 +131,39 @@ def test_the_check_catches_the_imports_that_used_to_run_upward():
   assert upward([('mixri_jax/demo.py', 1, 'demo', 'train'), ('mixri_jax/evaluate/run.py', 1, 'evaluate', 'bop'),
                  ('mixri_jax/datasets/input/loader.py', 1, 'datasets.input', 'datasets.formats'),
                  ('mixri_jax/refs.py', 1, 'refs', 'geometry')]) == []
+
+
+def _project_names(path):
+  """[(line, module, name or None)] of every `import mixri_jax...` and `from mixri_jax... import name` in `path`."""
+  found = []
+  for node in ast.walk(ast.parse(open(path).read(), path)):
+    if isinstance(node, ast.Import):
+      found += [(node.lineno, alias.name, None) for alias in node.names if alias.name.startswith('mixri_jax')]
+    elif isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or '').startswith('mixri_jax'):
+      found += [(node.lineno, node.module, alias.name) for alias in node.names]
+  return found
+
+
+def test_every_script_outside_the_package_imports_what_exists():
+  """The entry points, data/ and bench/ name only modules and names the package has: a script is not run by the
+  tests, so a module moved or a function renamed would otherwise break it unseen."""
+  import importlib
+  scripts = [os.path.join(ROOT, name) for name in ('train.py', 'train_refiner.py', 'eval.py')]
+  for folder in ('data', 'bench', os.path.join('bench', 'accuracy')):
+    scripts += sorted(os.path.join(ROOT, folder, name) for name in os.listdir(os.path.join(ROOT, folder))
+                      if name.endswith('.py'))
+  missing = []
+  for path in scripts:
+    for line, module, name in _project_names(path):
+      for candidate in [module] + ([f'{module}.{name}'] if name else []):
+        try:
+          imported = importlib.import_module(candidate)
+        except ModuleNotFoundError as error:
+          if not (error.name or '').startswith('mixri_jax'):
+            break  # an optional extra's dependency (apache_beam, torch) that this environment lacks
+          if candidate == module or not hasattr(importlib.import_module(module), name):
+            missing.append(f'{os.path.relpath(path, ROOT)}:{line}: {error}')
+          break
+        if candidate == module and (name is None or hasattr(imported, name)):
+          break
+  assert len(scripts) > 20 and missing == []

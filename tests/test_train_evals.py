@@ -23,7 +23,7 @@ def test_train_py_writes_bop_ar_at_every_eval_step(tmp_path_factory, tmp_path):
   done = subprocess.run(
       [sys.executable, 'train.py', '--config', 'configs/tiny.py', f'--workdir={workdir}', '--config.total_steps=4',
        '--config.validate_every=2', '--config.log_every=1', f'--config.bop_evals.dataset_dir={dataset}',
-       '--config.test.batch_sizes=(4,)'],
+       '--config.test.batch_sizes=(4,)', '--config.data.num_workers=0'],
       cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-3000:]
   with open(os.path.join(workdir, 'metrics.jsonl')) as f:

@@ -17,8 +17,8 @@ pytestmark = pytest.mark.slow  # trains the tiny config in subprocesses (resume 
 
 def test_a_killed_run_restarted_ends_as_if_never_stopped(train_reference, train_cache, tmp_path):
   workdir = str(tmp_path)
-  run = subprocess.Popen(runs.command(workdir), env=runs.env(train_cache), cwd=runs.ROOT, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
+  run = subprocess.Popen(runs.command(workdir, runs.WORKER), env=runs.env(train_cache), cwd=runs.ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   metrics = os.path.join(workdir, 'metrics.jsonl')
   # Killed once checkpoint 16 is complete and step 17 logged: the steps after 16 are lost and must be redone.
   while run.poll() is None:
@@ -28,9 +28,9 @@ def test_a_killed_run_restarted_ends_as_if_never_stopped(train_reference, train_
       break
     time.sleep(0.01)
   assert run.wait() == -signal.SIGKILL, 'the run ended before it could be killed'
-  log = runs.train(workdir, train_cache)
+  log = runs.train(workdir, train_cache, runs.WORKER)  # the data iterator's state restored in its worker
   assert f'resuming from step {runs.EVERY}' in log
-  assert runs.losses(workdir) == train_reference[1]  # bitwise
+  assert runs.losses(workdir) == train_reference[1]  # bitwise, though the reference read its batches in-process
 
 
 def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(train_reference, train_cache, tmp_path):

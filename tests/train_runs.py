@@ -2,7 +2,9 @@
 command line and the environment of one persistent compilation cache; the fixtures of that cache and of the
 reference run they compare with are conftest.py's `train_cache` and `train_reference`.
 
-Every run shares one persistent compilation cache, so runs of the same program after the first load it instead
+The runs read their batches in-process (data.num_workers = 0: no worker process to start); the killed run reads
+them from a worker process, as by default, and still ends with the reference's losses (the loader makes the
+same batches with any number of workers). Every run shares one persistent compilation cache, so runs of the same program after the first load it instead
 of compiling it, and `jax_disable_most_optimizations` keeps the first compilations short. Both only change how
 fast the numbers come, not which numbers: every run compares against the one reference run.
 """
@@ -16,7 +18,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS, EVERY = 48, 16  # checkpoints and validation at 16, 32, 48
 FLAGS = ['--config', os.path.join(ROOT, 'configs', 'tiny.py'), f'--config.total_steps={STEPS}',
          f'--config.checkpoint_every={EVERY}', '--config.keep_checkpoints=3', '--config.log_every=1',
-         f'--config.validate_every={EVERY}', '--config.optim.schedule=constant']
+         f'--config.validate_every={EVERY}', '--config.optim.schedule=constant', '--config.data.num_workers=0']
+WORKER = '--config.data.num_workers=1'  # the default: batches from a grain worker process, the same batches
 SHORT = ['--config.total_steps=5']  # the constant schedule makes these 5 steps a prefix of the reference's
 
 
