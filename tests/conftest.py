@@ -2,6 +2,7 @@
 leaves out the tests marked `@pytest.mark.slow` (a whole module: `pytestmark`), each with the reason beside it:
 they train, compile full networks or start processes."""
 import os
+import shutil
 
 # The suite runs on the CPU. With libtpu installed (the `aot` extra, for ahead-of-time TPU compilation) JAX
 # would otherwise probe for TPU hardware in every process, subprocesses included.
@@ -20,20 +21,50 @@ def fast_compiles():
   jax.config.update('jax_disable_most_optimizations', previous)
 
 
-@pytest.fixture(scope='module')
-def train_cache(tmp_path_factory):
-  """The persistent compilation cache of a test module's train.py runs (tests/train_runs.py)."""
-  return str(tmp_path_factory.mktemp('jax_cache'))
+def _session_dir(tmp_path_factory, worker_id):
+  """A folder of this test session shared by all its processes: the session's own temporary root under
+  pytest-xdist (each worker's lies below it), this process's otherwise."""
+  base = tmp_path_factory.getbasetemp()
+  return base if worker_id == 'master' else base.parent
 
 
-@pytest.fixture(scope='module')
-def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined-outer-name
+@pytest.fixture(scope='session')
+def train_cache(tmp_path_factory, worker_id):
+  """The persistent compilation cache of the session's train.py runs (tests/train_runs.py), shared by its test
+  processes: a program one of them compiled, the others load."""
+  path = _session_dir(tmp_path_factory, worker_id) / 'train_jax_cache'
+  path.mkdir(exist_ok=True)
+  return str(path)
+
+
+@pytest.fixture(scope='session')
+def train_reference(tmp_path_factory, worker_id, train_cache):  # pylint: disable=redefined-outer-name
   """One uninterrupted single-process, single-device train.py run of the tiny config for train_runs.STEPS
-  steps, which the runs of a test module compare with: (workdir, per-step losses)."""
+  steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, by the first
+  test process that asks (the others wait for it on a lock and read the same run)."""
+  import fcntl
   import train_runs
-  workdir = str(tmp_path_factory.mktemp('reference'))
-  train_runs.train(workdir, train_cache)
-  return workdir, train_runs.losses(workdir)
+  root = _session_dir(tmp_path_factory, worker_id)
+  workdir = root / 'train_reference'
+  with open(root / 'train_reference.lock', 'w') as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    if not (root / 'train_reference.done').exists():
+      shutil.rmtree(workdir, ignore_errors=True)  # a run cut short by a failed process
+      train_runs.train(str(workdir), train_cache)
+      (root / 'train_reference.done').touch()
+  return str(workdir), train_runs.losses(str(workdir))
+
+
+# The test files that take longest, first: pytest-xdist hands files to its workers in collection order, so the
+# long ones start at once and the short ones fill in around them (tests/test_train_resume.py waits for the
+# reference run tests/test_train_runs.py makes, so it comes a little later).
+LONGEST_FIRST = ('test_train_runs.py', 'test_demo.py', 'test_model.py', 'test_train_resume.py', 'test_kernels.py',
+                 'test_aot.py', 'test_train_learns.py')
+
+
+def pytest_collection_modifyitems(items):
+  order = {name: rank for rank, name in enumerate(LONGEST_FIRST)}
+  items.sort(key=lambda item: order.get(os.path.basename(str(item.fspath)), len(order)))
 
 
 def pytest_configure(config):
