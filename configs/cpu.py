@@ -42,7 +42,7 @@ def get_config(arg=None):
   c.keep_checkpoints = 24                 # all of them: the learning curve and the Table 4 budgets use them
   c.validate_every = 200
   c.test.num_refs = 8
-  c.test.num_points = 480                 # N at test time, chosen on the development sets (docs/RESULTS.md); training: 120
+  c.test.num_points = 480                 # N at test time, chosen on the development sets (docs/RESULTS.md); train: 120
   c.test.ransac_reproj_px = 16.0          # chosen on a held-out BOP set of other objects (bench/accuracy/tune_cpu.sh)
   c.test.ransac_iters = 1000              # chosen on the development sets (docs/RESULTS.md); configs/paper.py: 200
   # Deviations from the paper, chosen on LM-O's photographs and kept for not losing on the scans and the

@@ -4,8 +4,8 @@ reference run they compare with are conftest.py's `train_cache` and `train_refer
 
 The runs read their batches in-process (data.num_workers = 0: no worker process to start); the killed run reads
 them from a worker process, as by default, and still ends with the reference's losses (the loader makes the
-same batches with any number of workers). Every run shares one persistent compilation cache, so runs of the same program after the first load it instead
-of compiling it, and `jax_disable_most_optimizations` keeps the first compilations short. Both only change how
+same batches with any number of workers). Every run shares one persistent compilation cache, so runs of the
+same program after the first load it instead of compiling it, and `jax_disable_most_optimizations` keeps the first compilations short. Both only change how
 fast the numbers come, not which numbers: every run compares against the one reference run.
 """
 import json

@@ -1,5 +1,5 @@
-"""`train_and_validate(config, workdir, dataset_dir)`: the training run (docs/TRAINING.md), from a fresh start or from its last
-checkpoint, with metrics, validation, a progress bar and a guard against non-finite losses."""
+"""`train_and_validate(config, workdir, dataset_dir)`: the training run (docs/TRAINING.md), from a fresh start or
+from its last checkpoint, with metrics, validation, a progress bar and a guard against non-finite losses."""
 import contextlib
 import json
 import time
