@@ -1,6 +1,6 @@
 # Two commands set everything up on a fresh machine: `make demo` and `make test`. `make test-fast` leaves out the
-# tests marked slow (@pytest.mark.slow), for the edit-test loop: 142 s on two cores where docs/BENCHMARKS.md ("The
-# test suite") measured it. -rs prints why a test skipped.
+# tests marked slow (@pytest.mark.slow), for the edit-test loop: 321 s on two cores at the latest measurement
+# (docs/BENCHMARKS.md, "The test suite"). -rs prints why a test skipped.
 # Both run the test files on TEST_WORKERS processes (pytest-xdist; a file's tests stay together, sharing their
 # module fixtures); TEST_WORKERS=0 runs them in this process.
 # Both (re)build the virtual environment in .venv/ from the pinned dependencies first (requirements.lock, the
