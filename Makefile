@@ -2,7 +2,8 @@
 # tests marked slow (@pytest.mark.slow), for the edit-test loop: 321 s on two cores at the latest measurement
 # (docs/BENCHMARKS.md, "The test suite"). -rs prints why a test skipped.
 # Both run the test files on TEST_WORKERS processes (pytest-xdist; a file's tests stay together, sharing their
-# module fixtures); TEST_WORKERS=0 runs them in this process.
+# module fixtures); TEST_WORKERS=0 runs them in this process. Three processes on two cores beat two (951 s against
+# 1,119 s for make test, docs/BENCHMARKS.md): much of each test is single-threaded (tracing, starting processes).
 # Both (re)build the virtual environment in .venv/ from the pinned dependencies first (requirements.lock, the
 # oldest supported versions). `make test-newest` runs the tests `test-fast` runs on the newest supported
 # releases (requirements-newest.lock, resolved on Python 3.12) in .venv-newest/, with python3.12 from PATH or
@@ -23,7 +24,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 .PHONY: venv test test-fast test-newest test-beam demo bench clean
