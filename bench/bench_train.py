@@ -5,7 +5,7 @@
 
 The step is the trainer's own (`jit_train_step` over the data mesh, state donated) on a fixed random batch in
 the Batch contract's shapes (tests/random_batch.py), so data loading is not timed. FLOPs are counted on the
-step's jaxpr (train.step.train_step_flops, mixri_jax/flops.py: every backend, a scanned mixer's body once per
+step's jaxpr (train.step.Recipe.flops, mixri_jax/flops.py: every backend, a scanned mixer's body once per
 iteration), the peak memory per device from its memory analysis (arguments + outputs -
 donated + temporaries). The last line printed is one JSON object.
 """

@@ -1,4 +1,4 @@
-"""The train step's FLOPs counted on its jaxpr (train.step.train_step_flops) beside XLA's cost analysis of the
+"""The train step's FLOPs counted on its jaxpr (train.step.Recipe.flops) beside XLA's cost analysis of the
 unrolled lowering on this CPU, per sample, for each config named (docs/BENCHMARKS.md, "On the software a GPU user
 has"). Nothing compiles; each line is one JSON object.
 

@@ -54,17 +54,6 @@ def eval_step(params, batch: dict, *, loss_fn: LossFn) -> dict:
   return {**terms, 'loss': loss}
 
 
-def train_step_flops(config: ml_collections.ConfigDict, optimizer: optax.GradientTransformation,
-                     schedule: optax.Schedule, state, batch: dict) -> float:
-  """FLOPs of one MixRI `train_step` on the global `batch`, counted on its jaxpr (mixri_jax/flops.py): the
-  same figure on every backend, with nothing lowered or compiled. state and batch may be abstract, with or
-  without shardings."""
-  loss_fn = mixri_loss_fn(MixRI(config.model), config)
-  step = lambda state, batch: train_step(state, batch, loss_fn=loss_fn, optimizer=optimizer, schedule=schedule)
-  unsharded = lambda tree: jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype), tree)
-  return flops.count(step, unsharded(state), unsharded(batch))
-
-
 def compiler_options(platform: str, deterministic_gpu: bool = False) -> dict:
   """XLA options for a train step on `platform` ('cpu', 'gpu', ...).
 
@@ -108,8 +97,11 @@ class Recipe:
     return jit_train_step(mesh, self.loss_fn, self.optimizer, self.schedule, self.config.deterministic_gpu)
 
   def flops(self, state, batch: dict) -> float:
-    """FLOPs of one step on the global `batch` (`train_step_flops`)."""
-    return train_step_flops(self.config, self.optimizer, self.schedule, state, batch)
+    """FLOPs of one step on the global `batch`, counted on its jaxpr (mixri_jax/flops.py): the same figure on
+    every backend, with nothing lowered or compiled. state and batch may be abstract, with or without
+    shardings."""
+    unsharded = lambda tree: jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype), tree)
+    return flops.count(self.step, unsharded(state), unsharded(batch))
 
 
 def recipe(config: ml_collections.ConfigDict) -> Recipe:
