@@ -121,15 +121,6 @@ def test_the_training_step_fits_one_fixed_batch(source):
   times below the worst seed; a step that dropped its gradients, a wrong sign or a frozen network stays near
   1-fold."""
   config = _config(source, FIT_STEPS)
-  config.refiner_train.iterations, config.refiner_train.warmup_steps = 1, 5
-  samples = refiner_training.Samples(source, config, progress=False)
-  fixed = samples.draw(0)
-  samples.draw = lambda step: fixed
-  optimizer = refiner_training.make_optimizer(config)
-  state = refiner_training.initial_state(config, optimizer)
-  grad_fn, update = refiner_training.make_grad_fn(config), refiner_training.make_update(optimizer)
-  losses = []
-  for _ in range(FIT_STEPS):
-    state, loss = refiner_training.train_step(state, samples, grad_fn, update, config)
-    losses.append(loss)
+  config.refiner_train.warmup_steps = 5
+  losses = refiner_training.fixed_batch_losses(config, source, FIT_STEPS, progress=False)
   assert np.mean(losses[-5:]) <= losses[0] / FIT, losses[::10]

@@ -1,7 +1,5 @@
 """Whether the refiner's training step can learn at all: the step of `python train_refiner.py` on one fixed
-batch (the draws of step 0, always the same) for --steps steps at one iteration. A loss that falls to near zero
-says the step, the gradients and the network's capacity are sound, so that a run that does not beat the
-identity update lacks data and steps rather than a working step (docs/RESULTS.md, "Refinement").
+batch for --steps steps (train.refiner.fixed_batch_losses; docs/RESULTS.md, "Refinement").
 
   python bench/accuracy/refiner_fixed_batch.py --config configs/refiner_cpu.py --dataset_dir SCENES [--steps 400]
 
@@ -28,21 +26,12 @@ flags.mark_flags_as_required(['config', 'dataset_dir'])
 def main(argv):
   del argv
   config = _CONFIG.value
-  config.refiner_train.iterations = 1
   config.refiner_train.steps = _STEPS.value
   config.refiner_train.warmup_steps = min(config.refiner_train.warmup_steps, _STEPS.value // 10)
-  samples = refiner.Samples(_DATASET_DIR.value, config, progress=False)
-  fixed = samples.draw(0)
-  samples.draw = lambda step: fixed
-  optimizer = refiner.make_optimizer(config)
-  state = refiner.initial_state(config, optimizer)
-  grad_fn, update = refiner.make_grad_fn(config), refiner.make_update(optimizer)
-  start, losses = time.perf_counter(), []
-  for step in range(_STEPS.value):
-    state, loss = refiner.train_step(state, samples, grad_fn, update, config)
-    losses.append(loss)
-    if step % 25 == 0:
-      print(f'step {step}: loss {loss:.5f}', flush=True)
+  start = time.perf_counter()
+  losses = refiner.fixed_batch_losses(config, _DATASET_DIR.value, _STEPS.value)
+  for step in range(0, _STEPS.value, 25):
+    print(f'step {step}: loss {losses[step]:.5f}')
   print(json.dumps({'first_loss': losses[0], 'last_loss': losses[-1], 'steps': _STEPS.value,
                     'batch_size': config.refiner_train.batch_size, 'seconds': time.perf_counter() - start}))
 

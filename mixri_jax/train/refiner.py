@@ -280,6 +280,25 @@ def train(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, pro
   return state
 
 
+def fixed_batch_losses(config, dataset_dir: str, steps: int, progress: bool = True) -> list:
+  """The loss of each of `steps` training steps on one fixed batch (the draws of step 0, every step, at one
+  iteration), from a fresh state: whether the step can learn at all. A sound step drives it towards zero
+  (bench/accuracy/refiner_fixed_batch.py, tests/test_refiner_training.py), so that a run which does not beat the
+  identity update lacks data and steps rather than a working step."""
+  config = config.copy_and_resolve_references()
+  config.refiner_train.iterations = 1
+  samples = Samples(dataset_dir, config, progress)
+  fixed = samples.draw(0)
+  samples.draw = lambda step: fixed
+  optimizer = make_optimizer(config)
+  state, grad_fn, update = initial_state(config, optimizer), make_grad_fn(config), make_update(optimizer)
+  losses = []
+  for _ in tqdm(range(steps), desc='one batch', unit='step', disable=not progress):
+    state, loss = train_step(state, samples, grad_fn, update, config)
+    losses.append(loss)
+  return losses
+
+
 def export_newest(config, workdir: str, path: str) -> dict:
   """Writes the newest verified checkpoint of `workdir` as the refiner params file `path`."""
   manager = checkpoints.make_manager(workdir, config.refiner_train.keep_checkpoints)
