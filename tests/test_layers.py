@@ -152,18 +152,18 @@ def test_every_script_outside_the_package_imports_what_exists():
   for folder in ('data', 'bench', os.path.join('bench', 'accuracy')):
     scripts += sorted(os.path.join(ROOT, folder, name) for name in os.listdir(os.path.join(ROOT, folder))
                       if name.endswith('.py'))
-  missing = []
-  for path in scripts:
-    for line, module, name in _project_names(path):
-      for candidate in [module] + ([f'{module}.{name}'] if name else []):
-        try:
-          imported = importlib.import_module(candidate)
-        except ModuleNotFoundError as error:
-          if not (error.name or '').startswith('mixri_jax'):
-            break  # an optional extra's dependency (apache_beam, torch) that this environment lacks
-          if candidate == module or not hasattr(importlib.import_module(module), name):
-            missing.append(f'{os.path.relpath(path, ROOT)}:{line}: {error}')
-          break
-        if candidate == module and (name is None or hasattr(imported, name)):
-          break
+  def unresolved(module, name):
+    """Why `from module import name` (`import module` where name is None) fails, or None where it works or
+    fails only for an optional extra's dependency (apache_beam, torch) this environment lacks."""
+    try:
+      if name is not None and not hasattr(importlib.import_module(module), name):
+        importlib.import_module(f'{module}.{name}')  # a submodule not imported yet
+      elif name is None:
+        importlib.import_module(module)
+    except ModuleNotFoundError as error:
+      return str(error) if (error.name or '').startswith('mixri_jax') else None
+    return None
+
+  missing = [f'{os.path.relpath(path, ROOT)}:{line}: {why}' for path in scripts
+             for line, module, name in _project_names(path) if (why := unresolved(module, name))]
   assert len(scripts) > 20 and missing == []
