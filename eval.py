@@ -25,8 +25,9 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
-from mixri_jax import compilation, pretrained, user_errors
+from mixri_jax import compilation, user_errors
 from mixri_jax.evaluate import sweep as sweep_lib
+from mixri_jax.evaluate.network import load_params
 from mixri_jax.evaluate.run import evaluate, format_scores, needs_network
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
@@ -68,7 +69,7 @@ def main(argv):
     print(json.dumps(rows))
     return
   # A params file is checked against the config's model (and its crop size) as the demo checks it.
-  params = (pretrained.load(_PARAMS.value, _CONFIG.value)
+  params = (load_params(_PARAMS.value, _CONFIG.value)[0]
             if _PARAMS.value is not None and needs_network(_CONFIG.value) else None)
   scores = evaluate(_CONFIG.value, _WORKDIR.value, _DATASET_DIR.value, _DETECTIONS.value, _OUTPUT.value,
                     split=_SPLIT.value, vis_dir=_VIS.value, strict=_STRICT.value, checkpoint=_STEP.value, params=params)

@@ -12,9 +12,10 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from mixri_jax import pretrained, user_errors
+from mixri_jax import user_errors
 from mixri_jax.config import check_values
 from mixri_jax.datasets.preparation import embedded
+from mixri_jax.evaluate.network import load_params
 from mixri_jax.evaluate.run import training_evaluation
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.loop import train_and_validate
@@ -49,7 +50,7 @@ def main(argv):
   check_values(config)  # every field, before the params, the BOP evaluation or the model are touched
   distributed.initialize(config.distributed)  # before anything touches a JAX backend, as loading params does
   # A fine-tune's starting params, checked against config.model before anything is written.
-  init_params = pretrained.load(config.init_params, config) if config.init_params else None
+  init_params = load_params(config.init_params, config)[0] if config.init_params else None
   # The BOP evaluation of config.bop_evals (none by default) checks its inputs before training starts.
   on_validation = training_evaluation(config, _WORKDIR.value)
   # The data stage: config.data.dataset_dir, or the embedded dataset, prepared before training starts.

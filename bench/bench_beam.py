@@ -88,8 +88,8 @@ def _same_tree(a, b):
 def main(argv):
   del argv
   config = _CONFIG.value
-  results = {'machine': machine(), 'config': f'image_size={config.image_size}, S={config.num_refs}, '
-             f'N={config.num_points}', 'images': _IMAGES.value, 'workers': _WORKERS.value, 'runs': []}
+  results = {'machine': machine(), 'config': f'image_size={config.image_size}, S={config.data.num_refs}, '
+             f'N={config.data.num_points}', 'images': _IMAGES.value, 'workers': _WORKERS.value, 'runs': []}
   with tempfile.TemporaryDirectory() as tmp:
     source, banks = _source(config, _KEEP.value or tmp)
     args = ['--direct_running_mode=multi_processing', f'--direct_num_workers={_WORKERS.value}']

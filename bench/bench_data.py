@@ -109,8 +109,8 @@ def _engine(config, tmp, results):
 def main(argv):
   del argv
   config = _CONFIG.value
-  results = {'config': f'image_size={config.image_size}, S={config.num_refs}, '
-             f'N={config.num_points}, batch={config.batch_size}', 'machine': _machine()}
+  results = {'config': f'image_size={config.image_size}, S={config.data.num_refs}, '
+             f'N={config.data.num_points}, batch={config.batch_size}', 'machine': _machine()}
   with tempfile.TemporaryDirectory() as tmp:
     out = _PREPARED.value or _engine(config, tmp, results)
     rates, cpu_rates = {}, {}

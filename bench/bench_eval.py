@@ -78,7 +78,7 @@ def onboard(mesh, config, num_refs: int, seed: int):
   chosen = refs.select_views(refs.view_cameras(mesh, directions, config.image_size)[1], num_refs, rng)
   views = refs.render_views(mesh, directions[chosen], config.image_size)
   points, uv, occ = correspond.reference_correspondences(views.depth, views.mask, views.K, views.T_m2c,
-                                                         config.num_points, rng, config.data.occlusion_tau,
+                                                         config.data.num_points, rng, config.data.occlusion_tau,
                                                          config.data.erode_iterations)
   return views, points, uv, occ
 
@@ -107,7 +107,7 @@ def main(argv):
   bank = refs.render_views(mesh, icosphere(2)[0][:1], config.image_size)
 
   result = {'config': config_flags.get_config_filename(flags.FLAGS['config']), 'device': jax.devices()[0].device_kind,
-            'image_size': config.image_size, 'num_points': config.num_points, 'batch': _BATCH.value}
+            'image_size': config.image_size, 'num_points': config.data.num_points, 'batch': _BATCH.value}
   onboarding = median_seconds(lambda: onboard(mesh, config, config.test.num_refs, config.seed), _REPEATS.value)
   record(result, f'onboarding_s_S{config.test.num_refs}', onboarding, scale=1.0, digits=4)
   for num_refs in (int(s) for s in _NUM_REFS.value):

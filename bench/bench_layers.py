@@ -65,8 +65,8 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   config = _CONFIG.value
-  images = _BATCH.value * (config.num_refs + 1)
-  tokens = _BATCH.value * config.num_points * (config.num_refs + 1)  # SAF: N sequences of F_bar + S tokens
+  images = _BATCH.value * (config.data.num_refs + 1)
+  tokens = _BATCH.value * config.data.num_points * (config.data.num_refs + 1)  # SAF: N sequences of F_bar + S tokens
   matmuls = ((tokens, config.model.dim, config.model.dim * config.model.mlp_ratio), (2048, 2048, 2048))
   result = {'config': config_flags.get_config_filename(flags.FLAGS['config']),
             'overrides': config_flags.get_override_values(flags.FLAGS['config']), 'images': images,

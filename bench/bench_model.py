@@ -36,7 +36,7 @@ _TRAIN = flags.DEFINE_bool('train', False, 'Also time forward + backward + AdamW
 def synthetic_batch(config, batch_size):
   """Random inputs and targets at the config's shapes (speed does not depend on the values)."""
   rng = np.random.default_rng(0)
-  size, refs, points = config.image_size, config.num_refs, config.num_points
+  size, refs, points = config.image_size, config.data.num_refs, config.data.num_points
   return {
       'query': rng.integers(0, 256, (batch_size, size, size, 3), dtype=np.uint8),
       'refs': rng.integers(0, 256, (batch_size, refs, size, size, 3), dtype=np.uint8),

@@ -63,8 +63,8 @@ def main(argv):
             'batch': batch_size,
             'matmul_peak_gflops_per_s': peak, 'load_average_before': os.getloadavg()[0]}
   print(f'{"part":10s} {"pass":9s} {"wall s":>7s} {"CPU s":>7s} {"GFLOP":>7s} {"peak MiB":>9s}  (per sample)')
-  for name, (module, inputs, scalar) in parts(config.model, batch_size, config.image_size, config.num_refs,
-                                              config.num_points).items():
+  for name, (module, inputs, scalar) in parts(config.model, batch_size, config.image_size, config.data.num_refs,
+                                              config.data.num_points).items():
     params = jax.jit(module.init)(jax.random.key(0), *inputs)['params']
     forward = lambda p, *x: module.apply({'params': p}, *x)
     backward = jax.grad(lambda p, *x: jnp.sum(jnp.sin(scalar(forward(p, *x)))))

@@ -24,6 +24,7 @@ from timing import machine  # noqa: E402
 from mixri_jax import predict, pretrained  # noqa: E402
 from mixri_jax.datasets.preparation import embedded  # noqa: E402
 from mixri_jax.evaluate.estimator import PoseEstimator  # noqa: E402
+from mixri_jax.evaluate.network import load_params  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', 'configs/cpu.py', 'Experiment config file.', lock_config=True)
 _PARAMS = flags.DEFINE_string('params', None, 'Params file; default the shipped one of --config.')
@@ -39,7 +40,7 @@ def main(argv):
   out = tempfile.mkdtemp(prefix='bench-predict-')
   examples = [predict.write_bop_example(dataset_dir, detections, 0, im_id, os.path.join(out, f'{im_id:02d}'))
               for im_id in range(_EXAMPLES.value)]
-  estimator = PoseEstimator(config, pretrained.load(params_path, config), bank_cache=os.path.join(out, 'banks'))
+  estimator = PoseEstimator(config, load_params(params_path, config)[0], bank_cache=os.path.join(out, 'banks'))
   predictor = predict.Predictor(estimator)
   network = estimator.network
   rows = []

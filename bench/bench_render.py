@@ -68,7 +68,7 @@ def main(argv):
   config = _CONFIG.value
   if not _ALL_CORES.value:
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-  size, num_refs, num_points = config.image_size, config.test.num_refs, config.num_points
+  size, num_refs, num_points = config.image_size, config.test.num_refs, config.data.num_points
   tau, erode = config.data.occlusion_tau, config.data.erode_iterations
   rng = np.random.default_rng(0)
 

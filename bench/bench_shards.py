@@ -89,9 +89,9 @@ def main(argv):
   with config.unlocked():
     config.data.num_workers = 0
     config.data.augment = True
-  dtype = shards.sample_dtype(config.image_size, config.num_refs, config.num_points)
-  results = {'machine': machine(), 'config': f'image_size={config.image_size}, S={config.num_refs}, '
-             f'N={config.num_points}, batch={config.batch_size}', 'record_bytes': dtype.itemsize, 'formats': {}}
+  dtype = shards.sample_dtype(config.image_size, config.data.num_refs, config.data.num_points)
+  results = {'machine': machine(), 'config': f'image_size={config.image_size}, S={config.data.num_refs}, '
+             f'N={config.data.num_points}, batch={config.batch_size}', 'record_bytes': dtype.itemsize, 'formats': {}}
   with tempfile.TemporaryDirectory(dir=os.path.dirname(os.path.abspath(_PREPARED.value))) as tmp:
     folders = {}
     for shard_format in _FORMATS.value:

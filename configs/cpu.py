@@ -5,8 +5,8 @@ from configs import paper
 def get_config(arg=None):
   c = paper.get_config(arg)
   c.image_size = 112
-  c.num_refs = 8
-  c.num_points = 120
+  c.data.num_refs = 8
+  c.data.num_points = 120
   c.model.dim = 64
   c.model.rotations = 4
   c.model.stem_fields = 4

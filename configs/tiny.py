@@ -5,8 +5,8 @@ from configs import paper
 def get_config(arg=None):
   c = paper.get_config(arg)
   c.image_size = 64
-  c.num_refs = 4
-  c.num_points = 32
+  c.data.num_refs = 4
+  c.data.num_points = 32
   c.model.dim = 32
   c.model.rotations = 4
   c.model.stem_fields = 2

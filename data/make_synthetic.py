@@ -23,7 +23,7 @@ from absl import app, flags
 # The checkout this script is in, not an installed copy of the package (as data/prepare.py).
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from mixri_jax import user_errors  # noqa: E402
+from mixri_jax import schema, user_errors  # noqa: E402
 from mixri_jax.datasets.engine import bop_synthetic, synthetic  # noqa: E402
 from mixri_jax.datasets.preparation import embedded  # noqa: E402
 
@@ -36,34 +36,50 @@ _MESHES = flags.DEFINE_string('meshes', None, 'Folder of your meshes (metres) to
 _MESH_UNITS = flags.DEFINE_enum('mesh_units', 'm', ['m', 'mm'], 'Unit of the --meshes files.')
 _MESH_SPLIT = flags.DEFINE_string('mesh_split', None, 'Only the --meshes objects that objects.json puts in this split.')
 _SPLIT = flags.DEFINE_enum('split', 'train', ['train', 'val'], '--kind train: object id range (train or held-out val).')
-_HEIGHT = flags.DEFINE_integer('height', 480, 'Image height.')
-_WIDTH = flags.DEFINE_integer('width', 640, 'Image width.')
-_OBJECTS_PER_IMAGE = flags.DEFINE_list('objects_per_image', ['3', '6'], 'Min and max objects per image.')
-_TEXTURE_SIZE = flags.DEFINE_integer('texture_size', 256, 'Pixels of each of the six texture tiles of an object.')
-_IMAGES_PER_SHARD = flags.DEFINE_integer('images_per_shard', 100, '--kind train: images per tar shard.')
 _IMAGES_PER_SCENE = flags.DEFINE_integer('images_per_scene', 10, '--kind bop: images per BOP scene folder.')
-_GROUND = flags.DEFINE_float('ground', 0.0, 'Chance of a ground plane under the objects.')
-_SHADOWS = flags.DEFINE_bool('shadows', False, 'Shadow rays: objects shadow themselves, each other and the planes.')
-_SPECULAR = flags.DEFINE_float('specular', 0.0, "The random light's specular intensity is uniform in [0, this].")
 _BOX_NOISE = flags.DEFINE_float('box_noise', 0.0, '--kind bop: std of detection box sides, fraction of the box.')
 _FALSE_POSITIVES = flags.DEFINE_float('false_positives', 0.0, '--kind bop: mean false detections per image.')
+
+def _scene_flag(field: str):
+  """The flag of a scene field (schema.SCENE: 'data.synthetic_height' -> --height), with its default and doc."""
+  row, name = schema.FIELDS[field], field[len('data.synthetic_'):]
+  if isinstance(row.default, bool):
+    return flags.DEFINE_bool(name, row.default, row.doc)
+  if isinstance(row.default, int):
+    return flags.DEFINE_integer(name, row.default, row.doc)
+  if isinstance(row.default, float):
+    return flags.DEFINE_float(name, row.default, row.doc)
+  return flags.DEFINE_list(name, [str(v) for v in row.default], row.doc)
+
+
+# The scenes' randomisation, as config.data.synthetic_* makes it for the embedded set: one flag per field.
+_SCENE = {field: _scene_flag(field) for field in schema.SCENE_FIELDS}
+
+
+def _scene_values() -> dict:
+  """{field: value} of the scene flags, a list flag as a tuple of integers (ValueError naming it otherwise)."""
+  values = {}
+  for field, flag in _SCENE.items():
+    values[field] = flag.value
+    if isinstance(flag.value, list):
+      try:
+        values[field] = tuple(int(v) for v in flag.value)
+      except ValueError:
+        raise ValueError(f'--{flag.name}={",".join(flag.value)}: must be integers') from None
+  return values
 
 
 def scene_config():
   """The scenes' randomisation of these flags, as the embedded set makes it of a config's data section
   (embedded.scene_config)."""
-  low, high = (int(v) for v in _OBJECTS_PER_IMAGE.value)
-  data = ml_collections.ConfigDict(dict(
-      synthetic_height=_HEIGHT.value, synthetic_width=_WIDTH.value, synthetic_objects_per_image=(low, high),
-      synthetic_texture_size=_TEXTURE_SIZE.value, synthetic_ground=_GROUND.value, synthetic_shadows=_SHADOWS.value,
-      synthetic_specular=_SPECULAR.value))
+  data = {field[len('data.'):]: value for field, value in _scene_values().items()}
   return embedded.scene_config(ml_collections.ConfigDict({'data': data}))
 
 
 def check_flags():
-  """ValueError naming the first flag whose size or count cannot make a dataset, before anything is made."""
-  sizes = {'num_images': _NUM_IMAGES, 'height': _HEIGHT, 'width': _WIDTH, 'texture_size': _TEXTURE_SIZE,
-           'images_per_shard': _IMAGES_PER_SHARD, 'images_per_scene': _IMAGES_PER_SCENE}
+  """ValueError naming the first flag whose size or count cannot make a dataset, before anything is made: the
+  scene flags by their config fields' rules (mixri_jax/schema.py), the others here."""
+  sizes = {'num_images': _NUM_IMAGES, 'images_per_scene': _IMAGES_PER_SCENE}
   if not _MESHES.value:
     sizes['num_objects'] = _NUM_OBJECTS
   for name, flag in sizes.items():
@@ -72,14 +88,18 @@ def check_flags():
   for name, flag in {'box_noise': _BOX_NOISE, 'false_positives': _FALSE_POSITIVES}.items():
     if not flag.value >= 0:  # NaN too
       raise ValueError(f'--{name}={flag.value}: must be a number >= 0')
-  counts = _OBJECTS_PER_IMAGE.value
-  try:
-    low, high = (int(v) for v in counts)
-  except ValueError:
-    raise ValueError(f'--objects_per_image={",".join(counts)}: must be two integers, the fewest and the most '
-                     'objects of an image') from None
-  if not 1 <= low <= high:
-    raise ValueError(f'--objects_per_image={low},{high}: must be 1 <= fewest <= most')
+  values = _scene_values()
+
+  def shown(field):
+    value = _SCENE[field].value
+    return f'--{_SCENE[field].name}={",".join(value) if isinstance(value, list) else value}'
+  for field, value in values.items():
+    what, ok = schema.RULES[field]
+    if not ok(value):
+      raise ValueError(f'{shown(field)}: must be {what}')
+  for names, what, ok in schema.CROSS_RULES:
+    if all(name in values for name in names) and not ok(values):
+      raise ValueError(f'{", ".join(shown(name) for name in names)}: must be {what}')
 
 
 def main(argv):
@@ -92,11 +112,11 @@ def main(argv):
     synthetic.check_mesh_sizes(meshes, units=_MESH_UNITS.value)  # before anything is written
   else:
     meshes = synthetic.generated_meshes(_SEED.value, synthetic.object_ids(split, _NUM_OBJECTS.value),
-                                        _TEXTURE_SIZE.value, progress=True)
+                                        _SCENE['data.synthetic_texture_size'].value, progress=True)
   config = scene_config()
   if _KIND.value == 'train':
     synthetic.write_training_set(_OUT.value, meshes, _NUM_IMAGES.value, _SEED.value, split, config,
-                                 _IMAGES_PER_SHARD.value)
+                                 _SCENE['data.synthetic_images_per_shard'].value)
     print(f'wrote {_NUM_IMAGES.value} images of {len(meshes)} objects to {_OUT.value} (MegaPose-GSO layout)')
   else:
     detections = bop_synthetic.write_bop_test_set(_OUT.value, meshes, _NUM_IMAGES.value, _SEED.value, config,

@@ -9,8 +9,8 @@ MODEL_INPUTS = ('query', 'refs', 'ref_uv', 'ref_occ')  # the order of MixRI.__ca
 
 def model_input_shapes(config: ml_collections.ConfigDict, batch_size: int = 1) -> tuple[jax.ShapeDtypeStruct, ...]:
   """(query [B, R, R, 3] uint8, refs [B, S, R, R, 3] uint8, ref_uv [B, S, N, 2] float32, ref_occ [B, S, N]
-  float32) at R = config.image_size, S = config.num_refs, N = config.num_points."""
-  size, refs, points = config.image_size, config.num_refs, config.num_points
+  float32) at R = config.image_size, S = config.data.num_refs, N = config.data.num_points."""
+  size, refs, points = config.image_size, config.data.num_refs, config.data.num_points
   return (jax.ShapeDtypeStruct((batch_size, size, size, 3), jnp.uint8),
           jax.ShapeDtypeStruct((batch_size, refs, size, size, 3), jnp.uint8),
           jax.ShapeDtypeStruct((batch_size, refs, points, 2), jnp.float32),
@@ -34,6 +34,6 @@ def train_batch_shapes(config: ml_collections.ConfigDict, batch_size: int) -> di
   """What the train step reads of a batch: the model inputs, plus the query's ground truth that the loss
   reads (query_uv [B, N, 2] float32 crop pixels, query_occ [B, N] float32)."""
   shapes = dict(zip(MODEL_INPUTS, model_input_shapes(config, batch_size)))
-  shapes['query_uv'] = jax.ShapeDtypeStruct((batch_size, config.num_points, 2), jnp.float32)
-  shapes['query_occ'] = jax.ShapeDtypeStruct((batch_size, config.num_points), jnp.float32)
+  shapes['query_uv'] = jax.ShapeDtypeStruct((batch_size, config.data.num_points, 2), jnp.float32)
+  shapes['query_occ'] = jax.ShapeDtypeStruct((batch_size, config.data.num_points), jnp.float32)
   return shapes

@@ -23,7 +23,7 @@ from absl import logging
 from flax import serialization
 from jax.experimental import multihost_utils
 
-from mixri_jax.files import atomic_write
+from mixri_jax.files import atomic_write, open_binary
 
 ITEMS = ('state', 'data', 'iterator')
 PARAMS_KEY = '.params'
@@ -178,7 +178,7 @@ def read_params_file(path: str, expected, sha256: str | None = None, section: st
   """The params pytree of the params file `path`, checked against its recorded `sha256` (where given) and
   against `expected`, those of the model of the config's `section` (check_params_fit). ValueError naming the
   file for a damaged or foreign file."""
-  with open(path, 'rb') as f:
+  with open_binary(path) as f:
     data = f.read()
   if sha256 and hashlib.sha256(data).hexdigest() != sha256:
     raise ValueError(f'{path}: its sha256 differs from the one {os.path.basename(info_path(path))} records (a '

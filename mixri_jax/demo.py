@@ -12,7 +12,7 @@ training set and trains the config for a bounded time, then evaluates the traine
   python -m mixri_jax.demo [--config configs/cpu.py] [--train] [--config.train_minutes=20] [--workdir DIR]
 
 Each config has its own training directory, runs/demo-NAME, NAME the config file's name followed by a hash of
-the overrides a resumed run may not change (train.loop.RESUME_MAY_CHANGE), so demos of different models never
+the overrides a resumed run may not change (schema.may_change_on_resume), so demos of different models never
 share checkpoints; running the same command again continues its training. The training budget is
 config.train_minutes, 20 minutes unless the command line sets it; 60 minutes is the whole cpu recipe
 (docs/RESULTS.md), and 0 trains config.total_steps.
@@ -24,13 +24,12 @@ import shutil
 
 import ml_collections
 
-from mixri_jax import predict, pretrained
+from mixri_jax import checkpoint_format, predict, pretrained, schema
 from mixri_jax.config import check_values
 from mixri_jax.datasets.preparation import embedded
-from mixri_jax.evaluate.network import restore_params
+from mixri_jax.evaluate.network import load_params
 from mixri_jax.evaluate.run import BopEvaluator, needs_network
-from mixri_jax.model import MixRI
-from mixri_jax.train.loop import RESUME_MAY_CHANGE, train_and_validate
+from mixri_jax.train.loop import train_and_validate
 
 DEFAULT_MINUTES = 20.0  # config.train_minutes of the demo where --config.train_minutes does not set it
 METHODS = (  # (row label, CSV method name, eval overrides)
@@ -55,7 +54,7 @@ def shipped_refiner(config: ml_collections.ConfigDict, name: str) -> str:
 def demo_name(config_file: str, overrides: dict) -> str:
   """'cpu' for configs/cpu.py; 'cpu-HASH' where overrides change a field a resumed run may not change."""
   fixed = sorted((key, repr(value)) for key, value in overrides.items()
-                 if not any(key == f or key.startswith(f + '.') for f in RESUME_MAY_CHANGE))
+                 if not schema.may_change_on_resume(key))
   name = pretrained.config_name(config_file)
   if not fixed:
     return name
@@ -73,7 +72,7 @@ def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str
     run_config = config.copy_and_resolve_references()
     run_config.unlock()
     run_config.test.update(overrides)
-    if run_config.test.references != 'fps':  # MixRI+: its references come from the bank, the baseline's too
+    if run_config.test.reference_selection != 'fps':  # MixRI+: its references come from the bank, the baseline's too
       label = {'mixri': 'MixRI+', 'retrieval': 'retrieval among the bank'}.get(name, label)
       if name == 'retrieval':
         run_config.test.retrieval_among = 'bank'
@@ -103,7 +102,7 @@ def _shown(path: str) -> str:
 
 
 def _shipped_source(path: str) -> str:
-  info = pretrained.info_path(path)
+  info = checkpoint_format.info_path(path)
   if not os.path.exists(info):
     return _shown(path)
   with open(info) as f:
@@ -132,10 +131,10 @@ def run(config: ml_collections.ConfigDict, config_file: str, overrides: dict, tr
     if 'train_minutes' not in overrides:
       config.train_minutes = DEFAULT_MINUTES
     train_and_validate(config, workdir, embedded.training_data(config, progress))
-    params, step = restore_params(MixRI(config.model), config, workdir)
+    params, step = load_params(workdir, config)
     source = f'trained in {workdir} (step {step})'
   else:
-    params = pretrained.load(params_path, config)
+    params, _ = load_params(params_path, config)
     source = _shipped_source(params_path)
   os.makedirs(out, exist_ok=True)
   rows = evaluate_methods(config, params, dataset_dir, detections, out, progress, shipped_refiner(config, name))

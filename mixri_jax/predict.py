@@ -21,7 +21,6 @@ import os
 import sys
 import time
 
-import ml_collections
 import numpy as np
 from absl import logging
 
@@ -30,9 +29,8 @@ from mixri_jax.datasets.formats import bop
 from mixri_jax.datasets.formats import megapose_example as example_format
 from mixri_jax.evaluate import detections as detections_lib
 from mixri_jax.evaluate.estimator import Box, Observation, PoseEstimator
-from mixri_jax.evaluate.network import restore_params
+from mixri_jax.evaluate.network import load_params
 from mixri_jax.evaluate.setup import needs_network
-from mixri_jax.model import MixRI
 
 
 @dataclasses.dataclass
@@ -198,18 +196,6 @@ def write_bop_example(dataset_dir: str, detections: str, scene_id: int, im_id: i
   return out
 
 
-def load_params(config: ml_collections.ConfigDict, params_path: str | None, workdir: str | None,
-                step: int | None = None):
-  """The network's params for `config`: a params file (checked as pretrained.load checks it), a checkpoint of
-  a training run, or, with neither, the params shipped for the config file; None where config.test's method
-  needs none."""
-  if not needs_network(config):
-    return None
-  if workdir is not None:
-    return restore_params(MixRI(config.model), config, workdir, step)[0]
-  return pretrained.load(params_path, config)
-
-
 def format_outcome(outcome: Outcome) -> str:
   """The lines printed for one example: a table of its detections, then where its files went."""
   lines = [f'{outcome.example}: {len(outcome.poses)} detections, '
@@ -235,7 +221,9 @@ def format_outcome(outcome: Outcome) -> str:
 def main(paths, config, params_path=None, workdir=None, step=None, mesh_units='mm', pictures=True) -> int:
   """Runs every example of `paths`; prints each one's table; returns the number of examples that failed."""
   examples = example_folders(paths)
-  estimator = PoseEstimator(config, load_params(config, params_path, workdir, step))
+  # The network's params (none where config.test's method needs none): a params file or a training run's.
+  params = load_params(workdir or params_path, config, step)[0] if needs_network(config) else None
+  estimator = PoseEstimator(config, params)
   predictor = Predictor(estimator, mesh_units)
   failed = 0
   for example in examples:

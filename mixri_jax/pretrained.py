@@ -12,9 +12,9 @@ sha256. Each is written whole or not at all, the JSON first: a failure never lea
 
 `export` reads the newest checkpoint of WORKDIR that restores and verifies against the checksums the trainer
 recorded (evaluate/network.restore_params over checkpoint_format), read-only: it may run beside the training
-that writes them. `load` checks the file against the model built from the config, and warns where the config's
-crop size is not the one the params were trained at (the network runs at any size, but does worse at another:
-docs/RESULTS.md).
+that writes them. A params file is read back by evaluate/network.load_params (as any other source of params),
+which checks it against the model built from the config and warns where the config's crop size is not the one
+the params were trained at (the network runs at any size, but does worse at another: docs/RESULTS.md).
 """
 import hashlib
 import json
@@ -26,10 +26,7 @@ import jax
 import ml_collections
 
 from mixri_jax import checkpoint_format
-from mixri_jax.checkpoint_format import info_path
-from mixri_jax.config import check_trained_config
-from mixri_jax.evaluate.network import init_params, restore_params
-from mixri_jax.files import load_json
+from mixri_jax.evaluate.network import restore_params
 from mixri_jax.model import MixRI
 from mixri_jax.train.metrics import read_metrics
 
@@ -92,20 +89,6 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
           'model': json.loads(config.model.to_json_best_effort())}
   checkpoint_format.write_params_file(out, data, info)
   return info
-
-
-def load(path: str, config: ml_collections.ConfigDict):
-  """The params pytree of `path`, checked against the model built from `config` (every name, shape and dtype)
-  and, where the JSON beside it records them, against its sha256 and the model config they were trained with
-  and crop size (config.check_trained_config). ValueError naming the file on a mismatch; a logged warning
-  where the JSON records another image_size than config's."""
-  info, sha256 = info_path(path), None
-  if os.path.exists(info):
-    recorded = load_json(info)
-    sha256 = recorded.get('sha256')
-    check_trained_config(recorded, config, info)
-  expected = jax.eval_shape(lambda: init_params(MixRI(config.model), config))
-  return checkpoint_format.read_params_file(path, expected, sha256)
 
 
 if __name__ == '__main__':

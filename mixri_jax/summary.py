@@ -70,12 +70,12 @@ def main(argv):
   print(f'{"total":40s} {total:>12,d}')
   per_sample = forward_flops(config, _BATCH.value) / _BATCH.value
   print(f'forward: {per_sample / 1e9:.4g} GFLOP per sample ({config.image_size}x{config.image_size}, '
-        f'S={config.num_refs}, N={config.num_points})')
+        f'S={config.data.num_refs}, N={config.data.num_points})')
   print(json.dumps({'config': config_flags.get_config_filename(flags.FLAGS['config']),
                     'overrides': config_flags.get_override_values(flags.FLAGS['config']),
                     'params': total, 'flops_per_sample': per_sample,
-                    'image_size': config.image_size, 'num_refs': config.num_refs,
-                    'num_points': config.num_points, 'params_per_module': params_per_module(params, 1)}))
+                    'image_size': config.image_size, 'num_refs': config.data.num_refs,
+                    'num_points': config.data.num_points, 'params_per_module': params_per_module(params, 1)}))
 
 
 if __name__ == '__main__':

@@ -11,7 +11,7 @@ def random_batch(config, batch_size=2, seed=0, occluded_fraction=0.3):
   points outside the crop sit at (-1, -1), as the correspondence module writes them.
   """
   rng = np.random.default_rng(seed)
-  size, refs, points = config.image_size, config.num_refs, config.num_points
+  size, refs, points = config.image_size, config.data.num_refs, config.data.num_points
   margin = size // 4
   textures = rng.integers(0, 256, (batch_size, size + margin, size + margin, 3), dtype=np.uint8)
   offsets = rng.integers(0, margin + 1, (batch_size, refs + 1, 2))                    # (x, y) per view

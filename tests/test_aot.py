@@ -17,7 +17,7 @@ from mixri_jax.model import MixRI  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The tiny config made smaller still: the TPU compiler's time grows with the program's shapes.
-SMALL = ['--config.image_size=32', '--config.num_refs=2', '--config.num_points=8', '--config.model.dim=16']
+SMALL = ['--config.image_size=32', '--config.data.num_refs=2', '--config.data.num_points=8', '--config.model.dim=16']
 
 
 def _aot(*args):
@@ -42,7 +42,7 @@ def test_the_sharded_train_step_compiles_for_a_tpu_slice_and_reports_its_memory_
 
 
 def aot_param_count():
-  config = load_config('configs/tiny.py', {'image_size': 32, 'num_refs': 2, 'num_points': 8, 'model.dim': 16})
+  config = load_config('configs/tiny.py', {'image_size': 32, 'data.num_refs': 2, 'data.num_points': 8, 'model.dim': 16})
   params = jax.eval_shape(MixRI(config.model).init, jax.random.key(0), *batch.model_input_shapes(config))
   return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(params))
 

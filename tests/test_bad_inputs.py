@@ -335,7 +335,7 @@ def test_prepare_refuses_to_relabel_a_finished_split_made_with_another_config(br
   source_root, out = broken
   before = _files(out)
   status, lines = _command('data/prepare.py', '--config', TINY, '--source', source_root, '--out', out,
-                           '--config.num_points=16')
+                           '--config.data.num_points=16')
   _assert_one_line_error(status, lines, os.path.join(out, 'train', 'meta.json'), 'num_points=32 there, 16 now')
   assert _files(out) == before
   data = loader.Loader(load_config(TINY), dataset_dir=out)  # the right config is still accepted
@@ -367,8 +367,17 @@ def test_a_run_recorded_before_the_config_renames_resumes(tmp_path, caplog):
   workdir = tmp_path / 'run'
   os.makedirs(workdir / 'checkpoints' / '3')
   recorded = json.loads(load_config(TINY).to_json_best_effort())
-  for old, new in config_lib.RENAMED.items():
-    recorded[old] = recorded.pop(new)
+
+  def node(dotted):  # the dict holding the dotted name's leaf, and the leaf's key
+    *parents, leaf = dotted.split('.')
+    holder = recorded
+    for parent in parents:
+      holder = holder.setdefault(parent, {})
+    return holder, leaf
+  for old, new in reversed(config_lib.RENAMED.items()):  # the newest rename undone first
+    (holder, leaf), (old_holder, old_leaf) = node(new), node(old)
+    old_holder[old_leaf] = holder.pop(leaf)
+  assert 'num_refs' in recorded and 'references' in recorded['eval'] and 'references' in recorded['data']
   (workdir / 'config.json').write_text(json.dumps(recorded))
   with caplog.at_level(logging.WARNING):
     loop.check_resume_config(load_config(TINY), workdir)
@@ -378,7 +387,9 @@ def test_a_run_recorded_before_the_config_renames_resumes(tmp_path, caplog):
 @pytest.mark.parametrize('argv, old', [(['--config.eval.num_refs=8'], 'eval'),
                                        (['--config.eval_every', '5'], 'eval_every'),
                                        (['--sweep', 'eval.num_refs=4,8'], 'eval'),
-                                       (['--sweep=evals.split=val'], 'evals')])
+                                       (['--sweep=evals.split=val'], 'evals'),
+                                       (['--config.num_refs=8'], 'num_refs'),
+                                       (['--config.test.references=retrieval'], 'test.references')])
 def test_a_config_field_under_its_old_name_is_one_line_naming_the_new_one(argv, old, monkeypatch):
   monkeypatch.setattr(sys, 'argv', ['eval.py', '--config', TINY, *argv])
   with pytest.raises(SystemExit) as exit_:
@@ -387,6 +398,14 @@ def test_a_config_field_under_its_old_name_is_one_line_naming_the_new_one(argv, 
   assert line.startswith('eval.py: ') and '\n' not in line and f'config.{config_lib.RENAMED[old]}' in line
   with pytest.raises(ValueError, match=f'config.{old} is now config.{config_lib.RENAMED[old]}'):
     load_config(TINY, {f'{old}.x' if old in ('eval', 'evals') else old: 1})
+
+
+def test_a_config_file_that_sets_a_field_under_its_old_name_is_told_the_new_one(tmp_path):
+  path = tmp_path / 'mine.py'
+  path.write_text('from configs import tiny\n\ndef get_config(arg=None):\n  c = tiny.get_config(arg)\n'
+                  "  c.data.references = 'nearest'\n  return c\n")
+  with pytest.raises(ValueError, match='config.data.references is now config.data.reference_selection'):
+    config_lib.check_values(load_config(str(path)))
 
 
 # ------------------------------------------------------------------------------------------------ one writer
@@ -880,7 +899,9 @@ def test_a_bad_config_value_is_refused_before_anything_is_built(tmp_path, overri
 def test_make_synthetic_refuses_bad_sizes_and_meshes_in_the_wrong_unit_before_writing(tmp_path):
   out = str(tmp_path / 'out')
   for args, message in ((['--num_objects', '0'], '--num_objects=0: must be at least 1'),
-                        (['--objects_per_image', '4,2'], '--objects_per_image=4,2: must be 1 <= fewest <= most')):
+                        (['--objects_per_image', '4,2'],
+                         '--objects_per_image=4,2: must be two counts (fewest, most), fewest <= most'),
+                        (['--height', '0'], '--height=0: must be an integer >= 1')):
     status, lines = _command('data/make_synthetic.py', '--out', out, *args)
     _assert_one_line_error(status, lines, message)
   meshes = tmp_path / 'meshes'

@@ -5,7 +5,9 @@ import os
 
 import pytest
 
-from mixri_jax.config import CROSS_RULES, RULES, check_values, flat_fields, load_config
+from mixri_jax import schema
+from mixri_jax.config import check_values, flat_fields, load_config
+from mixri_jax.schema import CROSS_RULES, RULES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -29,9 +31,10 @@ def test_a_config_that_needs_a_folder_says_so():
 
 def test_mixri_plus_takes_each_scale_and_the_mixed_recipe_with_its_folder():
   plus, mix = load_config('configs/mixri_plus.py:cpu_mix:a/folder'), load_config('configs/cpu_mix.py:a/folder')
-  assert (plus.num_refs, plus.test.num_refs, plus.data.references, plus.test.references) == (4, 4, 'nearest',
-                                                                                            'retrieval')
-  assert plus.data.scan_dir == 'a/folder' and plus.data.to_dict() == {**mix.data.to_dict(), 'references': 'nearest'}
+  assert (plus.data.num_refs, plus.test.num_refs, plus.data.reference_selection,
+          plus.test.reference_selection) == (4, 4, 'nearest', 'retrieval')
+  assert plus.data.scan_dir == 'a/folder'
+  assert plus.data.to_dict() == {**mix.data.to_dict(), 'num_refs': 4, 'reference_selection': 'nearest'}
   assert load_config('configs/mixri_plus.py:cpu').image_size == load_config('configs/cpu.py').image_size
   with pytest.raises(ValueError, match='unknown scale'):
     load_config('configs/mixri_plus.py:huge')
@@ -47,7 +50,7 @@ def test_override_and_misspelt_override():
 def test_paper_values():
   """The paper's training recipe (supplementary, training details; docs/PROTOCOL.md, "Training")."""
   c = load_config('configs/paper.py')
-  assert (c.image_size, c.num_refs, c.num_points, c.model.dim) == (224, 12, 240, 256)
+  assert (c.image_size, c.data.num_refs, c.data.num_points, c.model.dim) == (224, 12, 240, 256)
   assert (c.model.mixer_iters, c.model.sap_iters, c.model.saf_iters, c.model.marq_iters) == (4, 2, 2, 2)
   assert (c.optim.learning_rate, c.optim.b1, c.optim.b2, c.optim.weight_decay) == (1e-4, 0.9, 0.999, 5e-4)
   assert (c.optim.warmup_steps, c.total_steps, c.batch_size) == (200, 600_000, 32)
@@ -119,17 +122,39 @@ def test_every_rule_names_a_field_of_the_paper_config():
   assert {name for names, _, _ in CROSS_RULES for name in names} <= fields
 
 
+def test_every_field_has_a_doc_a_default_that_keeps_its_rule_and_a_section():
+  for name, field in schema.FIELDS.items():
+    assert field.doc and field.rule[1](field.default), name
+    assert name.rpartition('.')[0] in schema.SECTIONS, name
+
+
+def test_the_roles_are_read_off_the_table():
+  """What the resume rule, the prepared data's recipe and the trained-model check use (examples of each)."""
+  assert schema.may_change_on_resume('test.num_refs') and schema.may_change_on_resume('model.kernels')
+  assert not schema.may_change_on_resume('model.dim') and not schema.may_change_on_resume('data.num_refs')
+  assert schema.may_change_on_resume('test.a_field_since_removed')  # its section's role
+  assert not schema.may_change_on_resume('model.a_field_since_removed')
+  assert {'seed', 'image_size', 'data.num_refs', 'data.num_points', 'data.reference_selection'} <= set(
+      schema.RECIPE_FIELDS)
+  assert 'dtype' in schema.MODEL_HOW_COMPUTED and 'mixer_iters' in schema.MODEL_TEST_TIME
+  assert 'dim' not in schema.MODEL_HOW_COMPUTED + schema.MODEL_TEST_TIME
+
+
+def test_the_config_page_is_the_table():
+  with open(os.path.join(ROOT, 'docs', 'CONFIG.md')) as f:
+    assert f.read() == schema.markdown(), 'regenerate it: python -m mixri_jax.schema > docs/CONFIG.md'
+
+
 def test_the_choices_are_those_the_code_accepts():
   from mixri_jax import pose
   from mixri_jax.datasets.input import augment
-  from mixri_jax.datasets.preparation import prepare
-  from mixri_jax.evaluate import grouping, setup
+  from mixri_jax.evaluate import grouping, methods
   from mixri_jax.model import kernels
   choices = {name: RULES[name][0] for name in RULES}
   for name, accepted in (('model.kernels', kernels.KERNELS), ('model.attention', kernels.ATTENTION),
                          ('model.iterations', kernels.ITERATIONS), ('data.augment_ranges', augment.CHAINS),
-                         ('data.references', prepare.REFERENCES), ('test.method', tuple(grouping.METHODS)),
-                         ('test.references', setup.REFERENCES), ('test.pnp_refine', pose.REFINEMENTS)):
+                         ('test.method', tuple(grouping.METHODS)), ('test.pnp_refine', pose.REFINEMENTS),
+                         ('test.pose_fallback', methods.FALLBACKS)):
     assert choices[name] == f'one of {tuple(accepted)}', name
 
 

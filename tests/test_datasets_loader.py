@@ -43,7 +43,7 @@ def _equal(a, b):
 
 def test_batches_follow_the_contract(config):
   batch = loader.Loader(config).batch(0)
-  B, S, N, R = config.batch_size, config.num_refs, config.num_points, config.image_size
+  B, S, N, R = config.batch_size, config.data.num_refs, config.data.num_points, config.image_size
   expected = {'query': ((B, R, R, 3), np.uint8), 'refs': ((B, S, R, R, 3), np.uint8),
               'ref_uv': ((B, S, N, 2), np.float32), 'ref_occ': ((B, S, N), np.float32),
               'query_uv': ((B, N, 2), np.float32), 'query_occ': ((B, N), np.float32),
@@ -135,7 +135,7 @@ def test_a_truncated_or_missing_shard_is_a_one_line_error_naming_it_before_any_b
 
 
 def _dtype(c):
-  return shards.sample_dtype(c.image_size, c.num_refs, c.num_points)
+  return shards.sample_dtype(c.image_size, c.data.num_refs, c.data.num_points)
 
 
 def test_array_record_shards_hold_the_samples_of_npy_shards_and_give_the_same_batches(config, tmp_path):
@@ -202,7 +202,7 @@ def test_a_foreign_record_file_is_a_one_line_error_naming_it(config, tmp_path, f
 def test_a_sample_that_fails_to_decode_is_skipped_counted_and_named_then_an_error(config, tmp_path):
   c = _copy(config, tmp_path, **{'data.num_workers': 1})
   path = shards.read_index(os.path.join(c.data.dataset_dir, 'train'))[0][0]
-  records = shards.load_shard(path, shards.sample_dtype(c.image_size, c.num_refs, c.num_points)).copy()
+  records = shards.load_shard(path, shards.sample_dtype(c.image_size, c.data.num_refs, c.data.num_points)).copy()
   records['points'][0] = np.nan
   key = records['key'][0].decode()
   shards.save_shard(path, records)
@@ -230,7 +230,7 @@ def test_missing_bank_is_a_bad_sample(config, tmp_path):
 
 def test_a_mismatched_config_is_refused(config, tmp_path):
   c = config.copy_and_resolve_references()
-  c.num_points = config.num_points * 2
+  c.data.num_points = config.data.num_points * 2
   with pytest.raises(ValueError, match='meta.json: prepared with num_points'):
     loader.Loader(c)
   # Shards whose records do not match the config, behind a meta.json that does: the shard file and the field.

@@ -66,7 +66,7 @@ def _smooth_object():
 
 
 def test_prepared_sample_is_consistent():
-  config = load_config('configs/tiny.py', {'image_size': 96, 'num_points': 64})
+  config = load_config('configs/tiny.py', {'image_size': 96, 'data.num_points': 64})
   mesh = _smooth_object()
   scene_config = scenes.SceneConfig(height=120, width=160, objects=(1, 1), distractors=(1, 2), depth=(0.35, 0.4),
                                     light=FLAT)
@@ -209,23 +209,23 @@ def test_command_lines_generate_and_prepare(tmp_path):
                   '--num_images', '2', '--width', '80', '--height', '60', '--texture_size', '16',
                   '--images_per_shard', '1'], cwd=repository, check=True, capture_output=True)
   result = subprocess.run([sys.executable, 'data/prepare.py', '--config', 'configs/tiny.py', '--source', source,
-                           '--out', out, '--config.num_points=16'], cwd=repository, check=True, capture_output=True,
+                           '--out', out, '--config.data.num_points=16'], cwd=repository, check=True, capture_output=True,
                           text=True)
   assert f'{out}/train: complete' in result.stdout
   index = shards.read_index(os.path.join(out, 'train'))
   tiny = load_config('configs/tiny.py')
-  sixteen = shards.sample_dtype(tiny.image_size, tiny.num_refs, 16)
+  sixteen = shards.sample_dtype(tiny.image_size, tiny.data.num_refs, 16)
   assert len(index) == 2 and all(shards.check_shard(path, count, sixteen.itemsize) is None for path, count in index)
 
 
 def test_mixri_plus_trains_on_the_views_around_the_querys_rotation():
-  # data.references = 'nearest': an anchor among the 3 bank views closest to the query's rotation out of plane,
+  # data.reference_selection = 'nearest': an anchor among the 3 bank views closest to the query's rotation out of plane,
   # then its 3 nearest neighbours, as retrieval gives them at test time; FPS spreads them instead.
   mesh = _smooth_object()
   scene_config = scenes.SceneConfig(height=120, width=160, objects=(1, 1), distractors=(0, 0), depth=(0.35, 0.4),
                                     light=FLAT)
   scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
-  config = load_config('configs/mixri_plus.py:tiny', {'image_size': 64, 'num_points': 32})
+  config = load_config('configs/mixri_plus.py:tiny', {'image_size': 64, 'data.num_points': 32})
   bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
   views = shards.views_of_bank(bank)
   R = np.asarray(views['T_m2c'], np.float64)[:, :3, :3]
@@ -233,7 +233,7 @@ def test_mixri_plus_trains_on_the_views_around_the_querys_rotation():
   closest = set(np.argsort(to_query)[:3].tolist())
   spreads = {}
   for choice in ('nearest', 'fps'):
-    config.data.references = choice
+    config.data.reference_selection = choice
     ids = [prepare.make_sample(scene, 0, views, config, np.random.default_rng(seed))['ref_ids'] for seed in range(6)]
     if choice == 'nearest':
       assert all(int(i[0]) in closest for i in ids) and all(np.array_equal(i, refs.neighbour_views(

@@ -18,7 +18,7 @@ import pytest
 from eval_bop_dataset import small_bop_dataset
 from mixri_jax import checkpoint_format, demo, pretrained
 from mixri_jax.config import load_config
-from mixri_jax.evaluate.network import init_params
+from mixri_jax.evaluate.network import init_params, load_params
 from mixri_jax.model import MixRI
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine.network import init_variables
@@ -72,7 +72,8 @@ def test_exported_params_load_back_with_their_provenance(workdir, exported):
   assert info['model'] == json.loads(config.model.to_json_best_effort())
   expected = init_params(MixRI(config.model), config)
   assert info['num_params'] == sum(leaf.size for leaf in jax.tree.leaves(expected))
-  loaded = pretrained.load(out, config)
+  loaded, step = load_params(out, config)
+  assert step is None  # a params file has no step
   assert jax.tree.structure(loaded) == jax.tree.structure(expected)
   assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(expected)))
 
@@ -81,10 +82,10 @@ def test_params_loaded_at_another_crop_size_than_they_were_trained_at_say_so(exp
   out, info = exported
   assert info['image_size'] == load_config(TINY).image_size
   with caplog.at_level(logging.WARNING):
-    pretrained.load(out, load_config(TINY))
+    load_params(out, load_config(TINY))
   assert 'image_size' not in caplog.text
   with caplog.at_level(logging.WARNING):
-    pretrained.load(out, load_config(TINY, {'image_size': 96}))  # the network runs at any multiple of 8
+    load_params(out, load_config(TINY, {'image_size': 96}))  # the network runs at any multiple of 8
   trained = info['image_size']
   assert f'tiny.json: the params were trained at image_size {trained}, config.image_size is 96' in caplog.text
 
@@ -93,13 +94,13 @@ def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(e
   out, _ = exported
   with pytest.raises(ValueError, match=r'tiny.json: the params were trained with another config.model \(model.'
                      r'query_position_encoding=True there, False here\)'):  # shapes alone cannot tell
-    pretrained.load(out, load_config(TINY, {'model.query_position_encoding': False}))
+    load_params(out, load_config(TINY, {'model.query_position_encoding': False}))
   with pytest.raises(ValueError, match='trained with another config.model'):
-    pretrained.load(out, load_config(TINY, {'model.dim': 16}))
+    load_params(out, load_config(TINY, {'model.dim': 16}))
   alone = str(tmp_path / 'alone.msgpack')  # without the JSON beside it the params' shapes are checked
   shutil.copy(out, alone)
   with pytest.raises(ValueError, match='do not fit config.model') as error:
-    pretrained.load(alone, load_config(TINY, {'model.dim': 16}))
+    load_params(alone, load_config(TINY, {'model.dim': 16}))
   assert str(error.value).startswith(alone + ': ') and '\n' not in str(error.value)
   damaged = str(tmp_path / 'tiny.msgpack')
   data = bytearray(open(out, 'rb').read())
@@ -107,11 +108,11 @@ def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(e
   open(damaged, 'wb').write(bytes(data))
   open(pretrained.info_path(damaged), 'w').write(open(pretrained.info_path(out)).read())
   with pytest.raises(ValueError, match=f'^{damaged}: its sha256 differs'):
-    pretrained.load(damaged, load_config(TINY))
+    load_params(damaged, load_config(TINY))
   os.remove(pretrained.info_path(damaged))  # without its JSON: the bytes are still checked against the model
   open(damaged, 'wb').write(b'not msgpack')
   with pytest.raises(ValueError, match=f'^{damaged}: '):
-    pretrained.load(damaged, load_config(TINY))
+    load_params(damaged, load_config(TINY))
 
 
 def test_an_export_cut_short_never_leaves_params_without_their_json(workdir, tmp_path, monkeypatch):
@@ -133,7 +134,7 @@ def test_an_export_cut_short_never_leaves_params_without_their_json(workdir, tmp
     pretrained.export(workdir, load_config(TINY), out)
   assert os.listdir(tmp_path) == ['tiny.json']  # the provenance alone: nothing loads as params
   with pytest.raises(FileNotFoundError):
-    pretrained.load(out, load_config(TINY))
+    load_params(out, load_config(TINY))
 
 
 def test_export_without_a_checkpoint_names_the_directory(tmp_path):
@@ -205,7 +206,7 @@ def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path):
   assert result.returncode == 0, result.stderr[-2000:]
   info = json.loads(open(pretrained.info_path(out)).read())
   assert info['step'] == 7 and info['overrides'] == {'total_steps': 7} and info['config'] == 'configs/tiny.py'
-  pretrained.load(out, load_config(TINY))
+  load_params(out, load_config(TINY))
   result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
                            '--workdir', str(tmp_path / 'none'), '--out', out],
                           cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
@@ -245,7 +246,7 @@ def test_every_shipped_params_file_loads_under_the_config_it_is_named_for(path):
   config_file = os.path.join('configs', base + '.py') + (f':{arg}' if arg else '')
   assert pretrained.default_path(config_file) == path
   config = load_config(config_file)
-  params = pretrained.load(path, config)  # its sha256, its recorded model, every leaf
+  params, _ = load_params(path, config)  # its sha256, its recorded model, every leaf
   with open(pretrained.info_path(path)) as f:
     info = json.load(f)
   assert sum(leaf.size for leaf in jax.tree.leaves(params)) == info['num_params']

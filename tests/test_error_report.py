@@ -12,10 +12,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval_bop_dataset import small_bop_dataset
-from mixri_jax.config import load_config
 from mixri_jax.evaluate import error_report
 from mixri_jax.evaluate import sweep as sweep_lib
-from mixri_jax.evaluate.run import check_config, evaluate, format_scores
+from mixri_jax.config import check_values, load_config
+from mixri_jax.evaluate.run import evaluate, format_scores
 from mixri_jax.pose import solve_pose
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -211,4 +211,4 @@ def test_lm_refinement_fits_the_oracle_poses_closer_to_their_noisy_inliers(datas
 
 def test_an_unknown_pnp_refinement_stops_before_any_work():
   with pytest.raises(ValueError, match="test.pnp_refine: 'gauss'"):
-    check_config(_oracle(**{'test.pnp_refine': 'gauss'}))
+    check_values(_oracle(**{'test.pnp_refine': 'gauss'}))

@@ -15,9 +15,9 @@ import pytest
 
 from corrupt import flip_a_byte_of_the_largest_file
 from eval_bop_dataset import small_bop_dataset
-from mixri_jax import user_errors
+from mixri_jax import checkpoint_format, user_errors
 from mixri_jax.config import load_config
-from mixri_jax.evaluate.network import init_params, restore_params
+from mixri_jax.evaluate.network import init_params, load_params, restore_params
 from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
@@ -58,6 +58,24 @@ def _workdir(path, model, config, steps=(3, 7)):
 
 def _same(a, b):
   return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_one_loader_takes_a_workdir_a_workdir_at_a_step_one_checkpoint_or_a_params_file(tmp_path, model, config):
+  workdir = _workdir(tmp_path / 'run', model, config)
+  one_checkpoint = os.path.join(workdir, 'checkpoints', '3')
+  for source, step, expected in ((workdir, None, 7), (workdir, 3, 3), (one_checkpoint, None, 3)):
+    params, got = load_params(source, config, step)
+    assert got == expected and _same(params, _params(model, config, expected)), source
+  path = str(tmp_path / 'exported.msgpack')
+  checkpoint_format.write_params_file(path, checkpoint_format.params_bytes(_params(model, config, 3)), {})
+  params, got = load_params(path, config)
+  assert got is None and _same(params, _params(model, config, 3))
+  with pytest.raises(ValueError, match='exported.msgpack: a params file has no steps'):
+    load_params(path, config, 3)
+  with pytest.raises(ValueError, match='a checkpoint of step 3, but step 7 was asked for'):
+    load_params(os.path.join(workdir, 'checkpoints', '3'), config, 7)
+  with pytest.raises(FileNotFoundError, match='nowhere: no such params file or training directory'):
+    load_params(str(tmp_path / 'nowhere'), config)
 
 
 def test_the_newest_by_default_and_any_step_on_request(tmp_path, model, config):

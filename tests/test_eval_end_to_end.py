@@ -156,7 +156,7 @@ def test_missing_model_is_left_out_and_strict_stops_eval_py_with_one_line_naming
 
 def test_eval_num_points_sets_the_correspondences_of_every_reference_set(dataset):
   obj_id = min(int(name[4:10]) for name in os.listdir(os.path.join(dataset, 'models')) if name.endswith('.ply'))
-  train_n = load_config('configs/tiny.py').num_points
+  train_n = load_config('configs/tiny.py').data.num_points
   for test_n, expected in ((0, train_n), (train_n + 9, train_n + 9)):
     obj = onboard(obj_id, dataset, load_config('configs/tiny.py', {'test.num_points': test_n}))
     assert obj.fps.points.shape == (expected, 3) and obj.fps.uv.shape[1:] == (expected, 2)

@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from eval_bop_dataset import small_bop_dataset
-from mixri_jax.config import load_config
+from mixri_jax.config import check_values, load_config
 from mixri_jax.evaluate import methods
 from mixri_jax.evaluate.detections import Detection
 from mixri_jax.evaluate.onboarding import onboard
-from mixri_jax.evaluate.run import check_config
 
 
 def test_fps_per_query_draws_a_set_per_detection_and_the_fixed_mode_one_per_object(tmp_path_factory):
@@ -34,11 +33,11 @@ def test_fps_per_query_draws_a_set_per_detection_and_the_fixed_mode_one_per_obje
 
 def test_fps_per_query_needs_fps_references():
   with pytest.raises(ValueError, match='test.fps_per_query'):
-    check_config(load_config('configs/mixri_plus.py:tiny', {'test.fps_per_query': True}))
+    check_values(load_config('configs/mixri_plus.py:tiny', {'test.fps_per_query': True}))
 
 
 def test_retrieval_among_the_references_needs_fps_references():
   plus = {'test.method': 'retrieval'}
   with pytest.raises(ValueError, match="test.retrieval_among='bank'"):
-    check_config(load_config('configs/mixri_plus.py:tiny', plus))
-  check_config(load_config('configs/mixri_plus.py:tiny', {**plus, 'test.retrieval_among': 'bank'}))
+    check_values(load_config('configs/mixri_plus.py:tiny', plus))
+  check_values(load_config('configs/mixri_plus.py:tiny', {**plus, 'test.retrieval_among': 'bank'}))

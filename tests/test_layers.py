@@ -8,7 +8,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The bottom layer: pure geometry, meshes, rendering, the network and the small units built on them. Each unit
 # names the bottom units it may import (directly; what those import comes with them).
 BOTTOM = {
-    'geometry': (), 'mesh': (), 'config': (), 'files': (), 'user_errors': ('config',), 'model': (), 'batch': (),
+    'geometry': (), 'mesh': (), 'schema': (), 'config': ('schema',), 'files': (), 'user_errors': ('config',),
+    'model': (), 'batch': (),
     'checkpoint_format': ('files',), 'flops': (),
     'render': ('geometry', 'mesh'),
     'correspond': ('geometry',), 'pose': ('geometry',), 'losses': ('model',),

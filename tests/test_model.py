@@ -64,9 +64,9 @@ def test_forward_and_loss_at_the_tiny_config(tiny):
   config, _, params, batch, evaluate = tiny
   outputs, loss, metrics = evaluate(params, batch)
   cells = config.image_size // 8
-  assert outputs['uv'].shape == (2, config.num_points, 2) and outputs['uv'].dtype == jnp.float32
-  assert outputs['occ_logit'].shape == (2, config.num_points)
-  assert outputs['heatmap'].shape == (2, config.num_points, cells, cells)
+  assert outputs['uv'].shape == (2, config.data.num_points, 2) and outputs['uv'].dtype == jnp.float32
+  assert outputs['occ_logit'].shape == (2, config.data.num_points)
+  assert outputs['heatmap'].shape == (2, config.data.num_points, cells, cells)
   # The soft-argmax returns a weighted mean of cell centres: inside [3.5, size - 4.5] crop pixels.
   assert np.all((outputs['uv'] >= 3.5) & (outputs['uv'] <= config.image_size - 4.5))
   assert np.isfinite(float(loss)) and set(metrics) >= {'loss', 'loss_occ', 'loss_loc'}
@@ -173,7 +173,7 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs(tiny):
 
 def _mixer_inputs(config, batch_size=2, seed=0):
   rng = np.random.default_rng(seed)
-  refs, points, dim, cells = config.num_refs, config.num_points, config.model.dim, (config.image_size // 8) ** 2
+  refs, points, dim, cells = config.data.num_refs, config.data.num_points, config.model.dim, (config.image_size // 8) ** 2
   tokens = jnp.asarray(rng.normal(size=(batch_size, refs, points, dim)), jnp.float32)
   visible = jnp.asarray(rng.uniform(size=(batch_size, refs, points)) < 0.7).at[0, 0].set(False)
   query = jnp.asarray(rng.normal(size=(batch_size, cells, dim)), jnp.float32)

@@ -5,9 +5,8 @@ import types
 import numpy as np
 import pytest
 
-from mixri_jax.config import load_config
+from mixri_jax.config import check_values, load_config
 from mixri_jax.evaluate import methods
-from mixri_jax.evaluate.run import check_config
 from mixri_jax.geometry import rotations
 
 T_BOX = np.array([0.02, -0.01, 0.8])
@@ -30,14 +29,14 @@ def config():
 def test_the_paper_config_has_it_off_and_bad_settings_are_refused():
   c = load_config('configs/paper.py')
   assert c.test.pose_fallback == 'none'
-  check_config(c)
+  check_values(c)
   for field, value, message in (('pose_fallback', 'box', 'test.pose_fallback'),
                                 ('fallback_min_inlier_ratio', 1.5, 'test.fallback_min_inlier_ratio'),
                                 ('fallback_translation_tolerance', 0.0, 'test.fallback_translation_tolerance')):
     bad = load_config('configs/paper.py')
     setattr(bad.test, field, value)
     with pytest.raises(ValueError, match=message):
-      check_config(bad)
+      check_values(bad)
 
 
 def test_a_pose_is_supported_by_enough_inliers_and_the_box_translation(config):

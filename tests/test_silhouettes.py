@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mixri_jax import refs
-from mixri_jax.config import load_config
+from mixri_jax.config import check_values, load_config
 from mixri_jax.datasets.engine import synthetic
 from mixri_jax.evaluate import baseline, methods, onboarding, silhouettes
 from mixri_jax.evaluate.detections import Detection
@@ -87,10 +87,9 @@ def test_silhouette_refinement_recovers_a_perturbed_pose_from_the_mask(obj):
 
 
 def test_silhouette_refinement_needs_the_mask_choice():
-  from mixri_jax.evaluate.setup import check_config
   with pytest.raises(ValueError, match='test.silhouette_refine .* test.mask_choice=True'):
-    check_config(_config(silhouette_refine=3))
-  check_config(_config(silhouette_refine=3, mask_choice=True))
+    check_values(_config(silhouette_refine=3))
+  check_values(_config(silhouette_refine=3, mask_choice=True))
 
 
 def test_a_mask_that_disagrees_with_its_box_falls_back_to_pnp_and_is_counted_as_without_a_mask(obj):

@@ -29,7 +29,7 @@ test.fallback_translation_tolerance from the two runs' estimates, without runnin
 network's pose where methods.pose_is_supported accepts it (against methods.box_translation), else the
 retrieval pose among the same references scored as methods.check_poses scores it; written as
 OUT/DATASET/fallback/R_T/mixri_DATASET-test.csv and scored. (The retrieval run retrieves among the object's FPS
-references, which are the network's with test.references = 'fps' and without test.fps_per_query.)
+references, which are the network's with test.reference_selection = 'fps' and without test.fps_per_query.)
 The last line is one JSON object of everything.
 """
 import json
@@ -44,14 +44,15 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 
 import numpy as np  # noqa: E402
 
-from mixri_jax import pretrained, user_errors  # noqa: E402
+from mixri_jax import user_errors  # noqa: E402
 from mixri_jax.bop import csv_io  # noqa: E402
 from mixri_jax.bop.score import score_results  # noqa: E402
 from mixri_jax.datasets.formats import bop  # noqa: E402
 from mixri_jax.evaluate import descriptors, methods, oracle  # noqa: E402
 from mixri_jax.evaluate.detections import detection_mask  # noqa: E402
+from mixri_jax.evaluate.network import load_params  # noqa: E402
 from mixri_jax.evaluate.run import BopEvaluator  # noqa: E402
-from mixri_jax.evaluate.setup import check_config  # noqa: E402
+from mixri_jax.config import check_values  # noqa: E402
 from mixri_jax.files import write_json  # noqa: E402
 from mixri_jax.geometry import camera  # noqa: E402
 from mixri_jax.geometry.crops import crop_query  # noqa: E402
@@ -183,7 +184,7 @@ def replay_fallback(evaluator: BopEvaluator, network_estimates, retrieval_estima
   c = config.copy_and_resolve_references()
   c.test.pose_fallback, c.test.fallback_min_inlier_ratio, c.test.fallback_translation_tolerance = \
       'retrieval', ratio, tolerance
-  check_config(c)
+  check_values(c)
   rows, refused, cameras = [], 0, {}
   for (d, net), (d_ret, ret) in zip(network_estimates, retrieval_estimates):
     if d != d_ret:
@@ -210,7 +211,7 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   config = _CONFIG.value
-  params = pretrained.load(_PARAMS.value, config)
+  params = load_params(_PARAMS.value, config)[0]
   shared, everything = {}, {}
   for dataset_dir in _DATASET_DIRS.value:
     name = _name(dataset_dir)

@@ -20,8 +20,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 
 import numpy as np  # noqa: E402
 
-from mixri_jax import pretrained  # noqa: E402
-from mixri_jax.evaluate.network import Network  # noqa: E402
+from mixri_jax.evaluate.network import Network, load_params  # noqa: E402
 from mixri_jax.evaluate.run import BopEvaluator  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Evaluation config (configs/NAME.py[:arg]).')
@@ -80,9 +79,9 @@ def main(argv):
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   config = _CONFIG.value
   if _COMPARE_CACHE.value:
-    compare_cache(config, pretrained.load(_PARAMS.value, config))
+    compare_cache(config, load_params(_PARAMS.value, config)[0])
     return
-  network = Network(config, pretrained.load(_PARAMS.value, config))
+  network = Network(config, load_params(_PARAMS.value, config)[0])
   predict, match = network.predict, network.match
   evaluator = BopEvaluator(config, _DATASET_DIR.value, _DETECTIONS.value, progress=False)
   ars = []

@@ -1,7 +1,7 @@
 """The pose of one's own objects in one's own images: `PoseEstimator`, the Python API behind
 `python -m mixri_jax.predict` (docs/PREDICT.md).
 
-  estimator = PoseEstimator(config, pretrained.load(PATH, config))   # the params loaded once
+  estimator = PoseEstimator(config, load_params(PATH, config)[0])   # the params loaded once (network.load_params)
   estimator.onboard('mug', 'meshes/mug/mug.ply')            # once per object: bank (cached on disk), references
   [[pose]] = estimator.estimate([Observation(rgb, K, [Box('mug', (x, y, w, h))])])
   pose.T_m2c, pose.score, pose.num_inliers
@@ -19,11 +19,12 @@ import ml_collections
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
+from mixri_jax.config import check_values
 from mixri_jax.evaluate import methods, onboarding, references, refining, scenes
 from mixri_jax.evaluate.detections import Detection
 from mixri_jax.evaluate.grouping import pipeline
 from mixri_jax.evaluate.network import Network
-from mixri_jax.evaluate.setup import check_config, needs_network
+from mixri_jax.evaluate.setup import needs_network
 from mixri_jax.geometry import camera
 from mixri_jax.geometry.crops import QueryCrop
 
@@ -100,14 +101,14 @@ class PoseEstimator:
   """MixRI (or config.test's method) on one's own meshes and images.
 
   config: an experiment config (configs/NAME.py), checked once; params: the network's weights for its model
-  (pretrained.load of a params file, or network.restore_params of a training run); None for a method that needs
+  (network.load_params of a params file or a training run); None for a method that needs
   none.
   bank_cache: where the 162-view banks of the meshes are kept (default config.test.bank_cache, else
   references.default_cache_root()), one folder per mesh content.
   """
 
   def __init__(self, config: ml_collections.ConfigDict, params=None, bank_cache: str | None = None):
-    check_config(config)
+    check_values(config)
     if config.test.method == 'oracle':
       raise ValueError("test.method='oracle' needs ground-truth poses; use 'network' or 'retrieval'")
     self.config = config

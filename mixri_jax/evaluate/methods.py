@@ -6,7 +6,7 @@
 - 'retrieval': the baseline, the pose of the most similar view (evaluate/baseline.py), chosen among the
   object's S references (config.test.retrieval_among = 'references', what MixRI sees) or all its bank views
   ('bank': a template baseline with 162 views).
-References are config.test.references: 'fps' (MixRI, fixed per object, or drawn per query with
+References are config.test.reference_selection: 'fps' (MixRI, fixed per object, or drawn per query with
 test.fps_per_query) or 'retrieval' (MixRI+, per query).
 
 config.test.pose_fallback = 'retrieval' (a deviation from the paper, off in configs/paper.py) makes MixRI robust
@@ -54,7 +54,7 @@ class Estimate:
 
 def num_references(config: ml_collections.ConfigDict) -> int:
   """S of the network's input: test.num_refs with FPS, 1 + retrieval_neighbours with MixRI+ retrieval."""
-  if config.test.references == 'retrieval':
+  if config.test.reference_selection == 'retrieval':
     return 1 + config.test.retrieval_neighbours
   return config.test.num_refs
 
@@ -65,13 +65,14 @@ def warm_up(network, count: int, config: ml_collections.ConfigDict) -> None:
     return
   size, num_refs, points = config.image_size, num_references(config), num_points(config)
   crops = np.zeros((1, size, size, 3), np.uint8)
-  if config.test.references == 'retrieval' or config.test.method == 'retrieval' or config.test.pose_fallback != 'none':
+  c = config.test
+  if c.reference_selection == 'retrieval' or c.method == 'retrieval' or c.pose_fallback != 'none':
     network.encode.prepare(count, crops)
-  if config.test.method == 'network' and config.test.cache_reference_features:
+  if c.method == 'network' and c.cache_reference_features:
     cells = size // 8
     network.match.prepare(count, crops, np.zeros((1, num_refs, cells, cells, config.model.dim), np.float32),
                           np.zeros((1, num_refs, points, 2), np.float32), np.zeros((1, num_refs, points), np.float32))
-  elif config.test.method == 'network':
+  elif c.method == 'network':
     network.predict.prepare(count, crops, np.zeros((1, num_refs, size, size, 3), np.uint8),
                             np.zeros((1, num_refs, points, 2), np.float32),
                             np.zeros((1, num_refs, points), np.float32))
@@ -81,9 +82,9 @@ def select_references(network, objects: dict, detections, crops, config, seeds=N
   """The references of each detection: its object's FPS set, or, with test.fps_per_query, an FPS set drawn for
   this detection (the paper's "for each inference": a start drawn from (config.seed, obj_id, seed of the
   detection)), or (MixRI+) the views around the bank view retrieved by global descriptor from the query crop."""
-  if config.test.references == 'fps' and config.test.fps_per_query:
+  if config.test.reference_selection == 'fps' and config.test.fps_per_query:
     return [per_query_references(objects[d.obj_id], seed, config) for d, seed in zip(detections, seeds)]
-  if config.test.references == 'fps':
+  if config.test.reference_selection == 'fps':
     return [objects[d.obj_id].fps for d in detections]
   _, anchors, _ = retrieve_views(network, objects, detections, crops, among='bank')
   return [retrieved_references(objects[d.obj_id], anchor, config) for d, anchor in zip(detections, anchors)]
@@ -168,7 +169,7 @@ def solve_all(references, uvs, occ_probs, detections, crops, config, pool=None, 
   the threads of `pool` (a concurrent.futures executor) where given: a solve depends on its inputs alone, so
   the poses do not depend on the threads.
 
-  The CSV score (config.test.score, checked by run.check_config) is the detection score x the RANSAC inlier
+  The CSV score (config.test.score, checked by config.check_values) is the detection score x the RANSAC inlier
   ratio ('det_x_inliers') or the detection score alone ('det'); a detection without a pose scores 0. With
   config.test.depth_check > 0 (a deviation from the paper, off in its config), a pose whose distance disagrees
   with the detection box's (`box_distance`, from `objects`) is moved to it (`check_depth`). config.test.pnp_refine

@@ -1,5 +1,6 @@
-"""The network at test time: MixRI's parameters from a checkpoint of the trainer (the newest readable one) (or a random
-initialisation where explicitly allowed), and its forward pass and encoder as padded jitted batches.
+"""The network at test time: MixRI's parameters from any source (`load_params`: a params file, a training run's
+newest readable checkpoint or one step of it, or a random initialisation where explicitly allowed), and its
+forward pass and encoder as padded jitted batches. Local paths and gs:// alike (etils.epath).
 """
 import hashlib
 import os
@@ -8,11 +9,13 @@ import jax
 import ml_collections
 from absl import logging
 
+from etils import epath
+
 from mixri_jax import checkpoint_format
 from mixri_jax.batch import initial_params
 from mixri_jax.config import check_trained_config
 from mixri_jax.evaluate.batching import PaddedJit, eval_devices
-from mixri_jax.files import load_json
+from mixri_jax.files import exists, is_local, load_json
 from mixri_jax.model import MixRI
 
 
@@ -22,6 +25,41 @@ def init_params(model: MixRI, config: ml_collections.ConfigDict):
   # The zero inputs are constants of the jitted function: XLA then drops the forward pass that init traces,
   # which halves the compile time.
   return jax.jit(lambda rng: initial_params(model, config, rng))(jax.random.PRNGKey(config.seed))
+
+
+def load_params(source: str, config: ml_collections.ConfigDict, step: int | None = None):
+  """(params, step) of `config`'s network from `source`, whatever it is (as big_vision's load_params):
+  - a params file (PATH.msgpack, its provenance JSON beside it: `read_params`; step None);
+  - a training run's WORKDIR: its newest readable checkpoint, or checkpoint `step` (`restore_params`; -1 for a
+    random initialisation where WORKDIR has none and config.test.random_init is set);
+  - one checkpoint of a run, WORKDIR/checkpoints/STEP.
+  Local or gs://. ValueError or FileNotFoundError, one line naming `source`, where it is none of these."""
+  path = epath.Path(source)
+  if path.parent.name == 'checkpoints' and path.name.isdigit():
+    if step is not None and step != int(path.name):
+      raise ValueError(f'{source}: a checkpoint of step {path.name}, but step {step} was asked for')
+    return restore_params(MixRI(config.model), config, os.fspath(path.parent.parent), int(path.name))
+  if path.is_dir() or (config.test.random_init and not exists(source)):
+    return restore_params(MixRI(config.model), config, source, step)
+  if step is not None:
+    raise ValueError(f'{source}: a params file has no steps; a step is read from a training run\'s workdir')
+  if not exists(source):
+    raise FileNotFoundError(f'{source}: no such params file or training directory')
+  return read_params(source, config), None
+
+
+def read_params(path: str, config: ml_collections.ConfigDict):
+  """The params pytree of the params file `path`, checked against the model built from `config` (every name,
+  shape and dtype) and, where the JSON beside it records them, against its sha256 and the model config they
+  were trained with and crop size (config.check_trained_config). ValueError naming the file on a mismatch; a
+  logged warning where the JSON records another image_size than config's."""
+  info, sha256 = checkpoint_format.info_path(path), None
+  if exists(info):
+    recorded = load_json(info)
+    sha256 = recorded.get('sha256')
+    check_trained_config(recorded, config, info)
+  expected = jax.eval_shape(lambda: init_params(MixRI(config.model), config))
+  return checkpoint_format.read_params_file(path, expected, sha256)
 
 
 def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
@@ -36,12 +74,13 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   beside the training never removes or moves the trainer's saves. With no checkpoint: a random initialisation
   (step -1) when config.test.random_init is set, else FileNotFoundError naming the directory.
   """
-  directory = os.path.join(os.path.abspath(workdir), 'checkpoints')
-  recorded = os.path.join(os.path.abspath(workdir), 'config.json')
-  if os.path.isdir(directory) and os.path.exists(recorded):
+  root = epath.Path(os.path.abspath(workdir) if is_local(workdir) else workdir)
+  directory, recorded = os.fspath(root / 'checkpoints'), os.fspath(root / 'config.json')
+  has_checkpoints = epath.Path(directory).is_dir()
+  if has_checkpoints and exists(recorded):
     check_trained_config(load_json(recorded), config, recorded)
   steps = []
-  if os.path.isdir(directory):
+  if has_checkpoints:
     manager = checkpoint_format.read_only_manager(directory)
     steps = sorted(manager.all_steps(), reverse=True)
   if step is not None and step not in steps:
@@ -134,11 +173,4 @@ class Network:
     self.predict.set_params(params)
     self.encode.set_params(params)
     self.match.set_params(params)
-
-
-def load_network(config: ml_collections.ConfigDict, workdir: str, step: int | None = None) -> tuple[Network, int]:
-  """The evaluated network and the checkpoint step it comes from (-1: random initialisation); `step` picks the
-  checkpoint, else the newest readable one (restore_params)."""
-  params, step = restore_params(MixRI(config.model), config, workdir, step)
-  return Network(config, params), step
 

@@ -61,8 +61,8 @@ def object_rng(seed: int, obj_id: int, anchor: int = -1) -> np.random.Generator:
 
 
 def num_points(config: ml_collections.ConfigDict) -> int:
-  """N at test time: test.num_points, or the training N (config.num_points) where that is 0."""
-  return config.test.num_points or config.num_points
+  """N at test time: test.num_points, or the training N (config.data.num_points) where that is 0."""
+  return config.test.num_points or config.data.num_points
 
 
 def reference_crop(bank: refs.RefBank, view: int, config: ml_collections.ConfigDict) -> QueryCrop:
@@ -90,7 +90,7 @@ def prepare(obj_id: int, mesh: mesh_lib.Mesh, bank: refs.RefBank, config: ml_col
   The BOP evaluation (`onboard`) and the API for one's own meshes (evaluate/estimator.py) both come here."""
   c = config.test
   obj = OnboardedObject(obj_id, mesh, bank)
-  if c.references == 'fps':  # the retrieval baseline retrieves among these too (test.retrieval_among)
+  if c.reference_selection == 'fps':  # the retrieval baseline retrieves among these too (test.retrieval_among)
     rng = object_rng(config.seed, obj_id)
     views = references.fps_views(bank, c.num_refs, rng)
     obj.fps = references.correspond_views(bank, views, num_points(config), rng, config.data.occlusion_tau,
@@ -105,7 +105,8 @@ def add_descriptors(obj: OnboardedObject, network, config: ml_collections.Config
   method retrieve (MixRI+, the retrieval baseline, MixRI's test.pose_fallback); the view crops are kept for the
   next weights."""
   c = config.test
-  if c.references == 'retrieval' or c.method == 'retrieval' or (c.method == 'network' and c.pose_fallback != 'none'):
+  if (c.reference_selection == 'retrieval' or c.method == 'retrieval'
+      or (c.method == 'network' and c.pose_fallback != 'none')):
     if obj.view_crops is None:
       obj.view_crops = np.stack([reference_crop(obj.bank, v, config).rgb for v in range(len(obj.bank))])
     obj.descriptors = descriptors.global_descriptors(network.encode(obj.view_crops))

@@ -20,14 +20,14 @@ import ml_collections
 import numpy as np
 from absl import logging
 
+from mixri_jax.config import check_values
 from mixri_jax.evaluate import methods, refining, scenes, setup, writing
 from mixri_jax.evaluate.failures import Failures
 from mixri_jax.evaluate.grouping import pipeline
-from mixri_jax.evaluate.network import Network, restore_params
+from mixri_jax.evaluate.network import Network, load_params
 from mixri_jax.evaluate.onboarding import add_descriptors
-from mixri_jax.evaluate.setup import check_config, needs_network, output_split  # noqa: F401  (the API)
+from mixri_jax.evaluate.setup import needs_network, output_split  # noqa: F401  (the API)
 from mixri_jax.evaluate.writing import format_scores  # noqa: F401  (the API)
-from mixri_jax.model import MixRI
 
 
 class BopEvaluator:
@@ -45,7 +45,7 @@ class BopEvaluator:
 
   def __init__(self, config: ml_collections.ConfigDict, dataset_dir: str, detections: str, split: str = 'test',
                progress: bool = True, shared: dict | None = None):
-    check_config(config)
+    check_values(config)
     self.config, self.dataset_dir, self.detections, self.split = config, dataset_dir, detections, split
     self.progress = progress
     self._shared = shared if shared is not None else {}
@@ -135,7 +135,8 @@ class BopEvaluator:
     output_split(output, self.split)
     if self.needs_network and network is None:
       if params is None:
-        raise ValueError(f'test.method={c.method!r} with test.references={c.references!r} needs the network\'s params')
+        raise ValueError(f'test.method={c.method!r} with test.reference_selection={c.reference_selection!r} '
+                         "needs the network's params")
       network = self.network(params)
     failures = Failures()
     failures.items = list(self._failures.items)
@@ -175,15 +176,15 @@ def evaluate(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, 
              split: str = 'test', vis_dir: str | None = None, network: Network | None = None,
              progress: bool = True, strict: bool = False, checkpoint: int | None = None, params=None) -> dict:
   """One evaluation: a BopEvaluator over the inputs, run once with the params of a checkpoint of `workdir`
-  (checkpoint `checkpoint` where given, else the newest readable one; network.restore_params), with `params`
+  (checkpoint `checkpoint` where given, else the newest readable one; network.load_params), with `params`
   already loaded (a params file: eval.py --params), or with an already loaded `network`. Writes the BOP19 CSV
   `output` (METHOD_DATASET-SPLIT.csv) and returns BopEvaluator.run's scores with checkpoint_step added (None:
   given params or network, or none needed; -1: random initialisation)."""
-  check_config(config)
+  check_values(config)
   output_split(output, split)
   step = None
   if needs_network(config) and network is None and params is None:
-    params, step = restore_params(MixRI(config.model), config, workdir, checkpoint)
+    params, step = load_params(workdir, config, checkpoint)
   evaluator = BopEvaluator(config, dataset_dir, detections, split, progress)
   _, scores = evaluator.run(params, output, vis_dir=vis_dir, strict=strict, network=network)
   scores['checkpoint_step'] = step

@@ -1,5 +1,5 @@
-"""Setting up a BOP evaluation, before any weights: the config checked, the detections read and every input
-checked, each object onboarded, the usable detections indexed by image."""
+"""Setting up a BOP evaluation, before any weights: the detections read and every input checked, each object
+onboarded, the usable detections indexed by image. (The config is checked by config.check_values.)"""
 import collections
 import time
 
@@ -7,46 +7,10 @@ import ml_collections
 from absl import logging
 from tqdm import tqdm
 
-from mixri_jax import pose
-from mixri_jax.config import check_values
 from mixri_jax.bop import csv_io
 from mixri_jax.evaluate import detections as detections_lib
 from mixri_jax.evaluate.failures import Failures
-from mixri_jax.evaluate.grouping import METHODS
-from mixri_jax.evaluate.methods import FALLBACKS
 from mixri_jax.evaluate.onboarding import onboard
-
-REFERENCES = ('fps', 'retrieval')
-
-
-def _one_of(field: str, value, allowed) -> None:
-  if value not in allowed:
-    raise ValueError(f'{field}: {value!r} is not one of {tuple(allowed)}')
-
-
-def check_config(config: ml_collections.ConfigDict) -> None:
-  """Raises ValueError for an evaluation config that cannot run, before any work is done: every field's own
-  rule (config.check_values), then the evaluation's rules between fields."""
-  check_values(config)
-  c = config.test
-  _one_of('test.method', c.method, METHODS)
-  _one_of('test.references', c.references, REFERENCES)
-  _one_of('test.retrieval_among', c.retrieval_among, ('references', 'bank'))
-  _one_of('test.score', c.score, ('det_x_inliers', 'det'))
-  _one_of('test.pnp_refine', c.pnp_refine, pose.REFINEMENTS)
-  _one_of('test.pose_fallback', c.pose_fallback, FALLBACKS)
-  if c.references == 'retrieval' and c.num_refs != 1 + c.retrieval_neighbours:
-    raise ValueError(f"test.references='retrieval' gives 1 + test.retrieval_neighbours = "
-                     f'{1 + c.retrieval_neighbours} references, but test.num_refs is {c.num_refs}')
-  if c.method == 'retrieval' and c.retrieval_among == 'references' and c.references != 'fps':
-    raise ValueError(f"test.method='retrieval' among the references needs test.references='fps' (it is "
-                     f"{c.references!r}); retrieval with retrieved references is test.retrieval_among='bank'")
-  if c.fps_per_query and c.references != 'fps':
-    raise ValueError(f"test.fps_per_query draws FPS references per detection; test.references is {c.references!r}")
-  if c.silhouette_refine and not c.mask_choice:
-    raise ValueError('test.silhouette_refine adjusts the pose test.mask_choice keeps; set test.mask_choice=True')
-  if c.pnp_threads < 0:
-    raise ValueError(f'test.pnp_threads: {c.pnp_threads} is negative (0 = one per core)')
 
 
 def output_split(output: str, split: str) -> None:
@@ -59,7 +23,7 @@ def output_split(output: str, split: str) -> None:
 def needs_network(config: ml_collections.ConfigDict) -> bool:
   """Whether config.test's method or references use the network's weights."""
   c = config.test
-  return c.method in ('network', 'retrieval') or c.references == 'retrieval'
+  return c.method in ('network', 'retrieval') or c.reference_selection == 'retrieval'
 
 
 def checked_inputs(dataset_dir: str, split: str, detections: str, shared: dict):

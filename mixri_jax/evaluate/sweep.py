@@ -16,10 +16,9 @@ from absl import logging
 
 from mixri_jax.config import check_values
 from mixri_jax.evaluate import error_report
-from mixri_jax.evaluate.network import restore_params
-from mixri_jax.evaluate.run import BopEvaluator, check_config, needs_network, output_split
+from mixri_jax.evaluate.network import load_params
+from mixri_jax.evaluate.run import BopEvaluator, needs_network, output_split
 from mixri_jax.files import atomic_write
-from mixri_jax.model import MixRI
 
 # The overall error summary of a setting, beside its AR (num_detections is the scores' own, left out ones included).
 ERROR_FIELDS = tuple(f for f in error_report.SUMMARY_FIELDS if f != 'num_detections')
@@ -115,7 +114,6 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
   for overrides, setting_config in zip(settings, configs):
     try:
       check_values(setting_config)
-      check_config(setting_config)
     except ValueError as e:
       raise ValueError(f'--sweep {setting_name(overrides)}: {e}') from None
   # Every checkpoint the settings name is read before anything is evaluated: a missing or unreadable step
@@ -126,7 +124,7 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
       key = (setting_config.model.to_json(), overrides.get(STEP, checkpoint))
       if key not in params_of:
         try:
-          params_of[key] = restore_params(MixRI(setting_config.model), setting_config, workdir, key[1])
+          params_of[key] = load_params(workdir, setting_config, key[1])
         except (FileNotFoundError, ValueError) as e:
           kind = FileNotFoundError if isinstance(e, FileNotFoundError) else ValueError
           raise kind(f'--sweep {setting_name(overrides)}: {e}') from None

@@ -12,6 +12,7 @@ from etils import epath
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from mixri_jax import schema
 from mixri_jax.config import check_values, differences, upgrade_recorded
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
 from mixri_jax.train import checkpoints, distributed
@@ -78,26 +79,14 @@ def _start(config, manager, init, abstract, init_params=None) -> tuple[TrainStat
   return (*restored, iterator)
 
 
-# Fields a resumed run may change: how long it runs, the params a new run starts from (a resume restores its
-# own), how it logs, saves and validates, its BOP and test-time settings, where its data lie and how they are read,
-# the learning rate and clipping that the NaN guard's advice changes, and how the model is computed (kernels,
-# attention, iterations, remat: the same function of the same parameters). Every other field (the model, the
-# data's content, seed, batch size, the loss, the rest of the optimiser) must be what WORKDIR/config.json
-# holds: a checkpoint continued under another config is another experiment with the first one's label.
-RESUME_MAY_CHANGE = ('total_steps', 'train_minutes', 'stop_at_step', 'init_params', 'log_every', 'tensorboard',
-                     'checkpoint_every', 'keep_checkpoints', 'validate_every', 'validation_batches', 'distributed',
-                     'test', 'bop_evals', 'optim.learning_rate', 'optim.grad_clip_norm', 'data.dataset_dir',
-                     'data.synthetic_dir', 'data.num_workers', 'data.prefetch', 'data.max_bad_samples',
-                     'model.kernels', 'model.attention', 'model.iterations', 'model.remat', 'deterministic_gpu')
-
-
 class ConfigMismatch(ValueError):
   """A resumed run's config differs from its workdir's config.json in a field that must not change."""
 
 
 def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
   """Raises ConfigMismatch, naming the fields, if WORKDIR has checkpoints and its config.json differs from
-  `config` in a field outside RESUME_MAY_CHANGE; logs the fields that differ and may. Writes nothing."""
+  `config` in a field a resumed run may not change (schema.may_change_on_resume: the fields of the role
+  RESUMABLE); logs the fields that differ and may. Writes nothing."""
   workdir = epath.Path(workdir)
   saved_path, directory = workdir / 'config.json', workdir / 'checkpoints'
   if not (saved_path.exists() and directory.exists() and any(p.name.isdigit() for p in directory.iterdir())):
@@ -108,7 +97,7 @@ def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
     raise ConfigMismatch(f'{saved_path}: unreadable ({error}); the checkpoints beside it cannot be matched '
                          'to a config') from None
   differing = differences(saved, config)
-  allowed = [n for n in differing if any(n == f or n.startswith(f + '.') for f in RESUME_MAY_CHANGE)]
+  allowed = [n for n in differing if schema.may_change_on_resume(n)]
   refused = [n for n in differing if n not in allowed]
   describe = lambda names: '; '.join(f'{n}={differing[n][0]!r} there, {differing[n][1]!r} now' for n in names)
   if refused:
@@ -135,7 +124,7 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_
   touches a JAX backend: train.py does).
   WORKDIR may be a local folder or any path etils.epath reads (gs://...). One run writes there at a time
   (WORKDIR/lock, workdir_lock.py): a second one raises WorkdirLocked. A resumed run whose config differs from
-  WORKDIR/config.json outside RESUME_MAY_CHANGE raises ConfigMismatch, before anything is written.
+  WORKDIR/config.json in a field a resume may not change (schema.RESUMABLE) raises ConfigMismatch, before anything is written.
   Raises NonFiniteError when a step's loss or gradient is not finite.
   on_validation(params, step) -> dict, where given, runs with every validation on process 0 and its scalars
   go into that step's metrics record (train.py passes the BOP evaluation of `config.bop_evals`; training does not

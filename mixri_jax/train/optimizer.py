@@ -13,8 +13,6 @@ def learning_rate_schedule(optim: ml_collections.ConfigDict, total_steps: int) -
   parameters (a ramp that starts at exactly 0 would spend step 0 on nothing). After the warm-up the rate stays at
   `optim.learning_rate` ('constant') or decays to 0 at `total_steps` ('cosine', 'linear').
   """
-  if optim.schedule not in ('constant', 'cosine', 'linear'):
-    raise ValueError(f"optim.schedule: {optim.schedule!r} is not one of 'constant', 'cosine', 'linear'")
   peak = optim.learning_rate
   warmup = optim.warmup_steps
   decay_steps = max(total_steps - warmup, 1)

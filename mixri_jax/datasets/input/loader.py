@@ -34,6 +34,7 @@ import grain
 import grain.python as grain_python
 import numpy as np
 
+from mixri_jax.config import upgrade_flat
 from mixri_jax.datasets.formats import shards
 from mixri_jax.datasets.input import augment
 from mixri_jax.files import FormatError, load_json
@@ -48,13 +49,6 @@ class BadSample(Exception):
   """A sample that cannot be used; the message names the shard file and the scene key."""
 
 
-def check_num_workers(value):
-  """config.data.num_workers as a worker count; anything but an integer >= 0 is a one-line error."""
-  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-    raise ValueError(f'config.data.num_workers={value!r}: must be an integer >= 0 (0 = no worker processes)')
-  return int(value)
-
-
 def check_split(split_dir, config):
   """The split's shards [(path, count)] and their record dtype, checked once before training: the sizes the
   split was prepared for (meta.json) against the config's, then each shard opened and checked against
@@ -64,13 +58,14 @@ def check_split(split_dir, config):
   than index.json or another record size, is a FormatError naming the file."""
   meta_path = os.path.join(split_dir, 'meta.json')
   meta = load_json(meta_path)
-  for key in ('image_size', 'num_refs', 'num_points'):
-    if not isinstance(meta, dict) or meta.get(key) != config[key]:
-      found = meta.get(key) if isinstance(meta, dict) else None
-      raise FormatError(f'{meta_path}: prepared with {key}={found}, but the config has {config[key]}; '
+  meta = upgrade_flat(meta) if isinstance(meta, dict) else {}
+  for key, wanted in (('image_size', config.image_size), ('data.num_refs', config.data.num_refs),
+                      ('data.num_points', config.data.num_points)):
+    if meta.get(key) != wanted:
+      raise FormatError(f'{meta_path}: prepared with {key}={meta.get(key)}, but the config has {wanted}; '
                         f'prepare the data for this config (data/prepare.py)')
   index = shards.read_index(split_dir)
-  dtype = shards.sample_dtype(config.image_size, config.num_refs, config.num_points)
+  dtype = shards.sample_dtype(config.image_size, config.data.num_refs, config.data.num_points)
   formats = {shards.shard_format(path) for path, _ in index}
   if len(formats) > 1:
     raise FormatError(f'{os.path.join(split_dir, "index.json")}: shards of several formats {sorted(formats)}')
@@ -173,8 +168,6 @@ class Augment(grain.transforms.RandomMap):
   (when `sensor`)."""
 
   def __init__(self, p, keep_background, ranges='gigapose', sensor=False):
-    if ranges not in augment.CHAINS:
-      raise ValueError(f'config.data.augment_ranges must be one of {augment.CHAINS}, not {ranges!r}')
     self._p, self._keep_background, self._ranges, self._sensor = p, keep_background, ranges, sensor
 
   def random_map(self, element, rng):
@@ -315,7 +308,7 @@ class Loader:
   def __init__(self, config, split='train', process_index=0, process_count=1, dataset_dir=None):
     if config.batch_size % process_count:
       raise ValueError(f'batch_size {config.batch_size} is not divisible by {process_count} processes')
-    self.num_workers = check_num_workers(config.data.num_workers)
+    self.num_workers = config.data.num_workers
     dataset_dir = dataset_dir or config.data.dataset_dir
     if not dataset_dir:
       raise ValueError("config.data.dataset_dir is '' (the embedded data): the loader reads prepared data only; "

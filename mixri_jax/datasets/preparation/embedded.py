@@ -98,9 +98,10 @@ def scene_name(config):
 
 def prepared_name(config):
   d = config.data
-  return (f'{scene_name(config)}-r{config.image_size}-s{config.num_refs}-n{config.num_points}'
+  return (f'{scene_name(config)}-r{config.image_size}-s{d.num_refs}-n{d.num_points}'
           f'-j{d.box_jitter:g}-c{d.crop_scale:g}-m{int(d.mask_background)}-v{d.min_visib_fract:g}'
-          f'-tau{d.occlusion_tau:g}-e{d.erode_iterations}' + ('' if d.references == 'fps' else f'-ref{d.references}'))
+          f'-tau{d.occlusion_tau:g}-e{d.erode_iterations}'
+          + ('' if d.reference_selection == 'fps' else f'-ref{d.reference_selection}'))
 
 
 def ensure_scenes(config, split, progress=True):

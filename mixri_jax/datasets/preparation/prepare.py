@@ -18,7 +18,8 @@ import numpy as np
 import tqdm
 from absl import logging
 
-from mixri_jax import correspond, refs
+from mixri_jax import correspond, refs, schema
+from mixri_jax.config import upgrade_flat
 from mixri_jax.datasets.preparation import banks as banks_lib
 from mixri_jax.datasets.formats import gso_1m, megapose_gso
 from mixri_jax.datasets.formats import shards
@@ -57,17 +58,13 @@ def bank_cache(out, source, image_size):
   return banks_lib.BankCache(os.path.join(out, 'banks'), image_size, source.load_mesh)
 
 
-# The config fields a prepared split depends on, besides the source: meta.json records them, and preparing into
-# a folder made with other values is refused rather than mixing two recipes under one label.
-RECIPE_FIELDS = ('seed', 'image_size', 'num_refs', 'num_points', 'data.box_jitter', 'data.crop_scale',
-                 'data.mask_background', 'data.min_visib_fract', 'data.occlusion_tau', 'data.erode_iterations',
-                 'data.references')
-REFERENCES = ('fps', 'nearest')
 
 
 def recipe(config, source_root, source):
-  """What the samples of a split are made from, as meta.json holds it: {field: value}. The source is known by
-  its shard count and object ids; its folder is recorded but not compared, so that a moved source still fits."""
+  """What the samples of a split are made from, as meta.json holds it: {field: value}, the config's fields of
+  the role schema.RECIPE (preparing into a folder made with other values is refused rather than mixing two
+  recipes under one label). The source is known by its shard count and object ids; its folder is recorded but
+  not compared, so that a moved source still fits."""
   def field(name):
     node = config
     for part in name.split('.'):
@@ -75,7 +72,7 @@ def recipe(config, source_root, source):
     return node
   return {'source': os.path.abspath(source_root) if is_local(source_root) else source_root, 'num_shards': len(source.shards),
           'objects': sorted(int(obj_id) for obj_id in source.objects),
-          **{name: field(name) for name in RECIPE_FIELDS}}
+          **{name: field(name) for name in schema.RECIPE_FIELDS}}
 
 
 def check_recipe(split_dir, wanted):
@@ -86,6 +83,7 @@ def check_recipe(split_dir, wanted):
   stored = load_json(meta_path)
   if not isinstance(stored, dict):
     raise FormatError(f'{meta_path}: expected a JSON object')
+  stored = upgrade_flat(stored)  # a split prepared before a field's rename
 
   def shown(value):
     return f'{len(value)} objects' if isinstance(value, list) else repr(value)
@@ -105,19 +103,17 @@ def make_sample(scene, instance_index, views, config, rng):
   box = jitter_box(instance.bbox_visib, data.box_jitter, rng)
   crop = crop_query(scene.rgb, scene.K, box, instance.mask_visib, size, data.crop_scale, data.mask_background)
   depth = camera.warp_crop(scene.depth, crop.M, size, nearest=True)
-  if data.references == 'nearest':  # MixRI+ (configs/mixri_plus.py): as retrieval chooses them at test time
-    ref_ids = refs.nearest_views(views['T_m2c'], instance.T_m2c[:3, :3], config.num_refs, rng)
-  elif data.references == 'fps':
-    ref_ids = refs.select_views(views['T_m2c'], config.num_refs, rng)
+  if data.reference_selection == 'nearest':  # MixRI+ (configs/mixri_plus.py): as retrieval chooses them at test time
+    ref_ids = refs.nearest_views(views['T_m2c'], instance.T_m2c[:3, :3], data.num_refs, rng)
   else:
-    raise ValueError(f'config.data.references: {data.references!r} is not one of {REFERENCES}')
+    ref_ids = refs.select_views(views['T_m2c'], data.num_refs, rng)
   chosen = views[ref_ids]
   points, ref_uv, ref_occ = correspond.reference_correspondences(
-      chosen['depth'], chosen['depth'] > 0, chosen['K'], chosen['T_m2c'], config.num_points, rng,
+      chosen['depth'], chosen['depth'] > 0, chosen['K'], chosen['T_m2c'], config.data.num_points, rng,
       data.occlusion_tau, data.erode_iterations)
   query_uv, query_occ = correspond.query_correspondences(points, crop.K_crop, instance.T_m2c, depth, size, size,
                                                          data.occlusion_tau)
-  record = np.zeros((), shards.sample_dtype(size, config.num_refs, config.num_points))
+  record = np.zeros((), shards.sample_dtype(size, config.data.num_refs, config.data.num_points))
   for name, value in [('query', crop.rgb), ('K_crop', crop.K_crop), ('T_m2c', instance.T_m2c),
                       ('obj_id', instance.obj_id), ('ref_ids', ref_ids), ('points', points), ('ref_uv', ref_uv),
                       ('ref_occ', ref_occ), ('query_uv', query_uv), ('query_occ', query_occ),
@@ -145,7 +141,7 @@ def prepare_shard(source, banks, shard, config, split, tally=None):
       rng = np.random.default_rng([config.seed, SPLIT_CODES[split], shard + 1, position, index])
       samples.append(make_sample(scene, index, banks.views(instance.obj_id), config, rng))
       used[instance.obj_id] = banks.key(instance.obj_id)
-  return np.array(samples, shards.sample_dtype(config.image_size, config.num_refs, config.num_points)), used
+  return np.array(samples, shards.sample_dtype(config.image_size, config.data.num_refs, config.data.num_points)), used
 
 
 def _shard_is_current(path, banks):
