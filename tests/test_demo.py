@@ -63,7 +63,7 @@ def test_demo_names_change_only_with_what_a_resumed_run_may_not_change():
 
 def test_exported_params_load_back_with_their_provenance(workdir, exported):
   out, info = exported
-  with open(pretrained.info_path(out)) as f:
+  with open(checkpoint_format.info_path(out)) as f:
     assert json.load(f) == info
   assert info['step'] == 7 and info['config'] == 'configs/tiny.py' and info['overrides'] == {'total_steps': 7}
   assert info['validation'] == {'step': 6, 'val_loss': 1.5}
@@ -106,10 +106,10 @@ def test_params_of_another_model_or_damaged_bytes_are_one_line_naming_the_file(e
   data = bytearray(open(out, 'rb').read())
   data[len(data) // 2] ^= 0xFF
   open(damaged, 'wb').write(bytes(data))
-  open(pretrained.info_path(damaged), 'w').write(open(pretrained.info_path(out)).read())
+  open(checkpoint_format.info_path(damaged), 'w').write(open(checkpoint_format.info_path(out)).read())
   with pytest.raises(ValueError, match=f'^{damaged}: its sha256 differs'):
     load_params(damaged, load_config(TINY))
-  os.remove(pretrained.info_path(damaged))  # without its JSON: the bytes are still checked against the model
+  os.remove(checkpoint_format.info_path(damaged))  # without its JSON: the bytes are still checked against the model
   open(damaged, 'wb').write(b'not msgpack')
   with pytest.raises(ValueError, match=f'^{damaged}: '):
     load_params(damaged, load_config(TINY))
@@ -204,7 +204,7 @@ def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path):
                            '--workdir', workdir, '--out', out, '--config.total_steps=7'],
                           cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
   assert result.returncode == 0, result.stderr[-2000:]
-  info = json.loads(open(pretrained.info_path(out)).read())
+  info = json.loads(open(checkpoint_format.info_path(out)).read())
   assert info['step'] == 7 and info['overrides'] == {'total_steps': 7} and info['config'] == 'configs/tiny.py'
   load_params(out, load_config(TINY))
   result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
@@ -230,7 +230,7 @@ def test_eval_py_evaluates_a_params_file_on_a_bop_folder_checked_as_the_demo_che
     assert result.returncode != 0 and not os.path.exists(output), result.stderr[-2000:]
   result = _eval_py('--params', out, '--config.model.dim=16', *common, '--output', output)
   last = result.stderr.strip().splitlines()[-1]
-  assert result.returncode == 1 and last.startswith(f'eval.py: {pretrained.info_path(out)}: ') and 'model.dim' in last
+  assert result.returncode == 1 and last.startswith(f'eval.py: {checkpoint_format.info_path(out)}: ') and 'model.dim' in last
   # At another crop size than it was trained at: evaluated, with the warning.
   result = _eval_py('--params', out, '--config.image_size=96', '--config.test.batch_sizes=(4,)', *common,
                     '--output', output)
@@ -247,7 +247,7 @@ def test_every_shipped_params_file_loads_under_the_config_it_is_named_for(path):
   assert pretrained.default_path(config_file) == path
   config = load_config(config_file)
   params, _ = load_params(path, config)  # its sha256, its recorded model, every leaf
-  with open(pretrained.info_path(path)) as f:
+  with open(checkpoint_format.info_path(path)) as f:
     info = json.load(f)
   assert sum(leaf.size for leaf in jax.tree.leaves(params)) == info['num_params']
   assert info['image_size'] == config.image_size  # the config it is named for runs it at the crop it learnt
