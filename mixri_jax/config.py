@@ -171,6 +171,14 @@ def flat_fields(config) -> dict:
   return found
 
 
+def check_value(name: str, value) -> None:
+  """ValueError, one line naming the field, its value and its rule, where `value` breaks the rule of the dotted
+  field `name` (schema.RULES): for a library function that takes one field's value directly."""
+  what, ok = schema.RULES[name]
+  if not ok(value):
+    raise ValueError(f'config.{name}: {value!r} is not {what}')
+
+
 def check_values(config) -> None:
   """Raises ValueError, one line naming the field, its value and its rule, for the first field of `config` that
   breaks its rule (schema.RULES), then for the first rule between fields it breaks (schema.CROSS_RULES); a field
@@ -180,9 +188,7 @@ def check_values(config) -> None:
   for name, value in fields.items():
     if name not in schema.RULES:
       raise ValueError(f'config.{name}: ' + (renamed(name) or 'no such field (mixri_jax/schema.py lists them)'))
-    what, ok = schema.RULES[name]
-    if not ok(value):
-      raise ValueError(f'config.{name}: {value!r} is not {what}')
+    check_value(name, value)
   for names, what, ok in schema.CROSS_RULES:
     if all(name in fields for name in names) and not ok(fields):
       shown = ', '.join(f'config.{name}={fields[name]!r}' for name in names)

@@ -231,7 +231,7 @@ def test_missing_bank_is_a_bad_sample(config, tmp_path):
 def test_a_mismatched_config_is_refused(config, tmp_path):
   c = config.copy_and_resolve_references()
   c.data.num_points = config.data.num_points * 2
-  with pytest.raises(ValueError, match='meta.json: prepared with num_points'):
+  with pytest.raises(ValueError, match='meta.json: prepared with data.num_points'):
     loader.Loader(c)
   # Shards whose records do not match the config, behind a meta.json that does: the shard file and the field.
   c = _copy(config, tmp_path, image_size=config.image_size * 2)
@@ -250,7 +250,7 @@ def test_an_unknown_worker_count_is_a_one_line_error_naming_the_field(config, wo
   c = config.copy_and_resolve_references()
   with c.ignore_type():
     c.data.num_workers = workers
-  with pytest.raises(ValueError, match=r'^config\.data\.num_workers=.*: must be an integer >= 0'):
+  with pytest.raises(ValueError, match=r'^config\.data\.num_workers: .* is not an integer >= 0'):
     loader.Loader(c)
 
 

@@ -74,7 +74,9 @@ def test_one_loader_takes_a_workdir_a_workdir_at_a_step_one_checkpoint_or_a_para
     load_params(path, config, 3)
   with pytest.raises(ValueError, match='a checkpoint of step 3, but step 7 was asked for'):
     load_params(os.path.join(workdir, 'checkpoints', '3'), config, 7)
-  with pytest.raises(FileNotFoundError, match='nowhere: no such params file or training directory'):
+  with pytest.raises(FileNotFoundError, match='nowhere.msgpack: no such params file'):
+    load_params(str(tmp_path / 'nowhere.msgpack'), config)
+  with pytest.raises(FileNotFoundError, match='nowhere/checkpoints: no checkpoint to evaluate'):
     load_params(str(tmp_path / 'nowhere'), config)
 
 

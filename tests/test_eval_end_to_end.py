@@ -166,7 +166,7 @@ def test_eval_softargmax_radius_sets_the_window_of_the_predicted_locations(param
   config = load_config('configs/tiny.py', {'test.softargmax_radius': 1.0, 'test.batch_sizes': (2,)})
   batch = random_batch(config)
   inputs = [batch[k] for k in ('query', 'refs', 'ref_uv', 'ref_occ')]
-  outputs = MixRI(config.model).apply({'params': params}, *inputs)
+  outputs = jax.jit(MixRI(config.model).apply)({'params': params}, *inputs)
   uv = Network(config, params).predict(*inputs)['uv']
   argmax = soft_argmax(outputs['heatmap'], config.model.softargmax_temperature, 1.0)  # radius 1: the argmax cell
   np.testing.assert_allclose(uv, cells_to_pixels(argmax, 8), atol=1e-4)

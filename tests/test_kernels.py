@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mixri_jax.config import load_config
+from mixri_jax.evaluate.network import init_params
 from mixri_jax.losses import mixri_loss
 from mixri_jax.model import MixRI, kernels
 from random_batch import random_batch
@@ -144,14 +145,16 @@ def test_the_scanned_mixer_initialises_with_the_unrolled_parameter_tree_and_its_
                'model.marq_iters': 1}
   configs = {it: load_config('configs/tiny.py', {**overrides, 'model.iterations': it}) for it in ITERATIONS}
   batch = _hard_batch(configs['scan'])
-  init = lambda config: jax.jit(MixRI(config.model).init)(jax.random.key(0), *[batch[k] for k in INPUTS])
-  params = {it: init(config)['params'] for it, config in configs.items()}
+  inputs = [batch[k] for k in INPUTS]
   shapes = lambda tree: jax.tree.map(lambda leaf: (leaf.shape, leaf.dtype), tree)
-  assert shapes(params['scan']) == shapes(params['unroll'])
-  (loss_scan, _), grads_scan = _loss_and_grads(configs['scan'], params['unroll'], batch)
-  (loss_unroll, _), grads_unroll = _loss_and_grads(configs['unroll'], params['unroll'], batch)
+  abstract = {it: jax.eval_shape(MixRI(config.model).init, jax.random.key(0), *inputs)['params']
+              for it, config in configs.items()}
+  assert shapes(abstract['scan']) == shapes(abstract['unroll'])
+  params = init_params(MixRI(configs['unroll'].model), configs['unroll'])
+  (loss_scan, _), grads_scan = _loss_and_grads(configs['scan'], params, batch)
+  (loss_unroll, _), grads_unroll = _loss_and_grads(configs['unroll'], params, batch)
   np.testing.assert_allclose(loss_scan, loss_unroll, rtol=1e-5)
-  assert shapes(grads_scan) == shapes(params['unroll'])
+  assert shapes(grads_scan) == shapes(params)
   scale = max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads_unroll))
   for got, want in zip(jax.tree.leaves(grads_scan), jax.tree.leaves(grads_unroll)):
     np.testing.assert_allclose(got, want, atol=1e-5 * scale)
@@ -192,7 +195,7 @@ def test_whole_model_outputs_and_gradients_agree_between_the_kernel_paths():
   overrides = {'model.mixer_iters': 2, 'model.sap_iters': 2, 'model.saf_iters': 2, 'model.marq_iters': 2}
   configs = {path: load_config('configs/tiny.py', {**overrides, 'model.kernels': path}) for path in ('cpu', 'xla')}
   batch = _hard_batch(configs['cpu'])
-  params = jax.jit(MixRI(configs['cpu'].model).init)(jax.random.key(0), *[batch[k] for k in INPUTS])['params']
+  params = init_params(MixRI(configs['cpu'].model), configs['cpu'])
   (loss_cpu, out_cpu), grads_cpu = _loss_and_grads(configs['cpu'], params, batch)
   (loss_xla, out_xla), grads_xla = _loss_and_grads(configs['xla'], params, batch)
   assert np.isfinite(loss_cpu)

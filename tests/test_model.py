@@ -7,26 +7,19 @@ import pytest
 
 from mixri_jax import summary
 from mixri_jax.config import load_config
-from mixri_jax.datasets.input.loader import DEVICE_KEYS
+from mixri_jax.evaluate.network import init_params
 from mixri_jax.losses import mixri_loss
 from mixri_jax.model import MixRI
 from mixri_jax.model.attention import TransformerBlock
 from mixri_jax.model.encoder import Encoder
 from mixri_jax.model.equivariant import rotated_filters
 from mixri_jax.model.mixer import Marq, Mixer
-from mixri_jax.train import distributed
-from mixri_jax.train.state import init_train_state
-from mixri_jax.train.step import jit_train_step, mixri_loss_fn
 from random_batch import random_batch
 
 INPUTS = ('query', 'refs', 'ref_uv', 'ref_occ')
 
 
 pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
-
-
-def _init(config, batch):
-  return jax.jit(MixRI(config.model).init)(jax.random.key(0), *[batch[k] for k in INPUTS])['params']
 
 
 @pytest.fixture(scope='module')
@@ -42,7 +35,7 @@ def tiny():
     loss, metrics = mixri_loss(outputs, batch, config.loss, config.image_size, config.model.softargmax_temperature)
     return outputs, loss, metrics
 
-  return config, model, _init(config, batch), batch, evaluate
+  return config, model, init_params(model, config), batch, evaluate
 
 
 def test_parameter_count_at_the_paper_config():
@@ -245,15 +238,18 @@ def test_remat_changes_neither_the_outputs_nor_the_gradients(tiny):
   want_loss, want_grads = loss_and_grads(config.model)
   got_loss, got_grads = loss_and_grads(remat_config.model)
   np.testing.assert_allclose(got_loss, want_loss, rtol=1e-6)
+  # Recomputation reorders float32 sums: the differences scale with the gradients' own size.
+  scale = max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(want_grads))
   for got, want in zip(jax.tree.leaves(got_grads), jax.tree.leaves(want_grads)):
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * scale)
 
 
 def test_the_query_position_encoding_switch_keeps_the_params_and_changes_the_outputs(tiny):
   config, _, params, batch, _ = tiny
   off = load_config('configs/tiny.py', {'model.query_position_encoding': False})
-  assert jax.tree.map(jnp.shape, _init(off, batch)) == jax.tree.map(jnp.shape, params)
   inputs = [batch[k] for k in INPUTS]
-  on_out = MixRI(config.model).apply({'params': params}, *inputs)
-  off_out = MixRI(off.model).apply({'params': params}, *inputs)
+  abstract = jax.eval_shape(MixRI(off.model).init, jax.random.key(0), *inputs)['params']
+  assert jax.tree.map(jnp.shape, abstract) == jax.tree.map(jnp.shape, params)
+  on_out = jax.jit(MixRI(config.model).apply)({'params': params}, *inputs)
+  off_out = jax.jit(MixRI(off.model).apply)({'params': params}, *inputs)
   assert np.abs(np.asarray(on_out['heatmap']) - np.asarray(off_out['heatmap'])).max() > 1e-4

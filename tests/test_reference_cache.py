@@ -3,6 +3,7 @@ match (per detection) gives the whole forward's outputs, and an evaluation with 
 references once instead of once per detection, to the same poses."""
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -22,18 +23,20 @@ def test_encode_references_then_match_equals_the_whole_forward():
   model = MixRI(config.model)
   params = init_params(model, config)
   batch = random_batch(config, batch_size=2, seed=3)
-  whole = model.apply({'params': params}, batch['query'], batch['refs'], batch['ref_uv'], batch['ref_occ'])
-  features = model.apply({'params': params}, batch['refs'], method=MixRI.encode_references)
+  # Jitted, each a whole program (op by op, the first pass compiles every op of the network on its own).
+  apply = jax.jit(model.apply, static_argnames='method')
+  whole = apply({'params': params}, batch['query'], batch['refs'], batch['ref_uv'], batch['ref_occ'])
+  features = apply({'params': params}, batch['refs'], method=MixRI.encode_references)
   assert features.shape == (*batch['refs'].shape[:2], config.image_size // 8, config.image_size // 8,
                             config.model.dim)
-  split = model.apply({'params': params}, batch['query'], features, batch['ref_uv'], batch['ref_occ'],
-                      method=MixRI.match)
+  split = apply({'params': params}, batch['query'], features, batch['ref_uv'], batch['ref_occ'],
+                method=MixRI.match)
   assert split.keys() == whole.keys()
   for key in whole:
     np.testing.assert_allclose(split[key], whole[key], rtol=1e-4, atol=1e-4, err_msg=key)
   # The references matter: other features give other outputs (the split does not ignore them).
-  other = model.apply({'params': params}, batch['query'], features[:, ::-1], batch['ref_uv'], batch['ref_occ'],
-                      method=MixRI.match)
+  other = apply({'params': params}, batch['query'], features[:, ::-1], batch['ref_uv'], batch['ref_occ'],
+                method=MixRI.match)
   assert np.abs(other['heatmap'] - whole['heatmap']).max() > 1e-3
 
 

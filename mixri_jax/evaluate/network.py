@@ -29,22 +29,23 @@ def init_params(model: MixRI, config: ml_collections.ConfigDict):
 
 def load_params(source: str, config: ml_collections.ConfigDict, step: int | None = None):
   """(params, step) of `config`'s network from `source`, whatever it is (as big_vision's load_params):
-  - a params file (PATH.msgpack, its provenance JSON beside it: `read_params`; step None);
-  - a training run's WORKDIR: its newest readable checkpoint, or checkpoint `step` (`restore_params`; -1 for a
-    random initialisation where WORKDIR has none and config.test.random_init is set);
-  - one checkpoint of a run, WORKDIR/checkpoints/STEP.
-  Local or gs://. ValueError or FileNotFoundError, one line naming `source`, where it is none of these."""
+  - a params file (PATH.msgpack, or any file; its provenance JSON beside it: `read_params`; step None);
+  - one checkpoint of a run, WORKDIR/checkpoints/STEP;
+  - anything else is a training run's WORKDIR: its newest readable checkpoint, or checkpoint `step`
+    (`restore_params`, whose FileNotFoundError names a WORKDIR without checkpoints; -1 for a random
+    initialisation there where config.test.random_init is set).
+  Local or gs://."""
   path = epath.Path(source)
   if path.parent.name == 'checkpoints' and path.name.isdigit():
     if step is not None and step != int(path.name):
       raise ValueError(f'{source}: a checkpoint of step {path.name}, but step {step} was asked for')
     return restore_params(MixRI(config.model), config, os.fspath(path.parent.parent), int(path.name))
-  if path.is_dir() or (config.test.random_init and not exists(source)):
+  if not (source.endswith('.msgpack') or (exists(source) and not path.is_dir())):
     return restore_params(MixRI(config.model), config, source, step)
   if step is not None:
     raise ValueError(f'{source}: a params file has no steps; a step is read from a training run\'s workdir')
   if not exists(source):
-    raise FileNotFoundError(f'{source}: no such params file or training directory')
+    raise FileNotFoundError(f'{source}: no such params file')
   return read_params(source, config), None
 
 

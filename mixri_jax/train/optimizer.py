@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from mixri_jax.config import check_value
+
 
 def learning_rate_schedule(optim: ml_collections.ConfigDict, total_steps: int) -> optax.Schedule:
   """Returns step -> learning rate: linear warm-up over `optim.warmup_steps`, then `optim.schedule`.
@@ -13,6 +15,7 @@ def learning_rate_schedule(optim: ml_collections.ConfigDict, total_steps: int) -
   parameters (a ramp that starts at exactly 0 would spend step 0 on nothing). After the warm-up the rate stays at
   `optim.learning_rate` ('constant') or decays to 0 at `total_steps` ('cosine', 'linear').
   """
+  check_value('optim.schedule', optim.schedule)
   peak = optim.learning_rate
   warmup = optim.warmup_steps
   decay_steps = max(total_steps - warmup, 1)

@@ -34,7 +34,7 @@ import grain
 import grain.python as grain_python
 import numpy as np
 
-from mixri_jax.config import upgrade_flat
+from mixri_jax.config import check_value, upgrade_flat
 from mixri_jax.datasets.formats import shards
 from mixri_jax.datasets.input import augment
 from mixri_jax.files import FormatError, load_json
@@ -308,6 +308,7 @@ class Loader:
   def __init__(self, config, split='train', process_index=0, process_count=1, dataset_dir=None):
     if config.batch_size % process_count:
       raise ValueError(f'batch_size {config.batch_size} is not divisible by {process_count} processes')
+    check_value('data.num_workers', config.data.num_workers)  # a Loader may be made without check_values
     self.num_workers = config.data.num_workers
     dataset_dir = dataset_dir or config.data.dataset_dir
     if not dataset_dir:
