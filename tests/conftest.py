@@ -30,11 +30,21 @@ def _session_dir(tmp_path_factory, worker_id):
 
 @pytest.fixture(scope='session')
 def train_cache(tmp_path_factory, worker_id):
-  """The persistent compilation cache of the session's train.py runs (tests/train_runs.py), shared by its test
-  processes: a program one of them compiled, the others load."""
-  path = _session_dir(tmp_path_factory, worker_id) / 'train_jax_cache'
+  """The session's persistent compilation cache, shared by its test processes and the train.py runs they start
+  (tests/train_runs.py): a program one of them compiled, the others load."""
+  path = _session_dir(tmp_path_factory, worker_id) / 'jax_cache'
   path.mkdir(exist_ok=True)
   return str(path)
+
+
+@pytest.fixture(scope='session', autouse=True)
+def compilation_cache(train_cache):  # pylint: disable=redefined-outer-name
+  """Every test compiles through the session's cache: many build the tiny network's programs anew (a new
+  Network, a new jitted function), which then load what an earlier test compiled. It changes how fast the
+  numbers come, never which (JAX keys an entry by the program, its compile options and the versions)."""
+  jax.config.update('jax_compilation_cache_dir', train_cache)
+  jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)
+  jax.config.update('jax_persistent_cache_min_entry_size_bytes', 0)
 
 
 @pytest.fixture(scope='session')
