@@ -37,6 +37,7 @@ def _step_and_inputs(overrides):
   return parts, jax.eval_shape(parts.init, jax.random.key(0)), random_batch(config, batch_size=2)
 
 
+@pytest.mark.slow  # traces the whole train step three times
 def test_the_train_step_count_is_the_same_scanned_or_unrolled_and_near_xlas_cost_analysis(monkeypatch):
   parts, state, batch = _step_and_inputs({'model.iterations': 'unroll'})
   xla_flops = jax.jit(parts.step).lower(state, batch).cost_analysis()['flops']

@@ -138,6 +138,7 @@ def test_cudnn_falls_back_to_xla_on_the_odd_lengths_it_refuses_with_a_mask(monke
   assert calls == [('xla', (2, 1, 1, 13)), ('cudnn', (2, 4, 12, 12))]
 
 
+@pytest.mark.slow  # compiles the model and its gradients twice
 def test_the_scanned_mixer_initialises_with_the_unrolled_parameter_tree_and_its_train_step_runs():
   # Parameters created inside the mixer's nested scans leak tracers on flax 0.12.9 and newer: init unrolls.
   # Two outer iterations, each scanning every module once: the nesting that leaked.

@@ -78,6 +78,7 @@ def test_iterations_grow_from_one():
   assert [refiner_training.iterations_at(s, config) for s in (0, 9, 10, 20, 29, 30, 99)] == [1, 1, 2, 3, 3, 3, 3]
 
 
+@pytest.mark.slow  # trains the refiner three times
 def test_a_resumed_run_ends_where_an_uninterrupted_one_does(source, tmp_path):
   straight = refiner_training.train(_config(source, 4), str(tmp_path / 'straight'), source, progress=False)
   refiner_training.train(_config(source, 2), str(tmp_path / 'cut'), source, progress=False)
