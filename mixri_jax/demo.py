@@ -28,6 +28,7 @@ from mixri_jax import checkpoint_format, predict, pretrained, schema
 from mixri_jax.config import check_values
 from mixri_jax.datasets.preparation import embedded
 from mixri_jax.evaluate.network import load_params
+from mixri_jax.evaluate import tables
 from mixri_jax.evaluate.run import BopEvaluator, needs_network
 from mixri_jax.train.loop import train_and_validate
 
@@ -84,15 +85,13 @@ def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str
   return rows
 
 
+COLUMNS = (('AR', 'AR', 3), ('VSD', 'AR_VSD', 3), ('MSSD', 'AR_MSSD', 3), ('MSPD', 'AR_MSPD', 3),
+           ('s/image', 'seconds_per_image', 2))
+
+
 def format_table(rows: list, num_refs: int, source: str, out: str) -> str:
-  lines = [f'\nNovel objects (embedded synthetic BOP test set, CNOS-format detections, S = {num_refs})',
-           f'params: {source}',
-           f'{"method":26s} {"AR":>6s} {"VSD":>6s} {"MSSD":>6s} {"MSPD":>6s}  s/image']
-  for label, s in rows:
-    vsd = '  -   ' if s['AR_VSD'] is None else f'{s["AR_VSD"]:6.3f}'
-    lines.append(f'{label:26s} {s["AR"]:6.3f} {vsd} {s["AR_MSSD"]:6.3f} {s["AR_MSPD"]:6.3f}  '
-                 f'{s["seconds_per_image"]:.2f}')
-  return '\n'.join(lines + [f'\nCSVs and pictures: {out}'])
+  return '\n'.join([f'\nNovel objects (embedded synthetic BOP test set, CNOS-format detections, S = {num_refs})',
+                    f'params: {source}', tables.format_table(rows, COLUMNS, 'method'), f'\nCSVs and pictures: {out}'])
 
 
 def _shown(path: str) -> str:

@@ -21,18 +21,18 @@ def fast_compiles():
   jax.config.update('jax_disable_most_optimizations', previous)
 
 
-def _session_dir(tmp_path_factory, worker_id):
+def _session_dir(tmp_path_factory):
   """A folder of this test session shared by all its processes: the session's own temporary root under
   pytest-xdist (each worker's lies below it), this process's otherwise."""
   base = tmp_path_factory.getbasetemp()
-  return base if worker_id == 'master' else base.parent
+  return base.parent if os.environ.get('PYTEST_XDIST_WORKER') else base
 
 
 @pytest.fixture(scope='session')
-def train_cache(tmp_path_factory, worker_id):
+def train_cache(tmp_path_factory):
   """The session's persistent compilation cache, shared by its test processes and the train.py runs they start
   (tests/train_runs.py): a program one of them compiled, the others load."""
-  path = _session_dir(tmp_path_factory, worker_id) / 'jax_cache'
+  path = _session_dir(tmp_path_factory) / 'jax_cache'
   path.mkdir(exist_ok=True)
   return str(path)
 
@@ -48,13 +48,13 @@ def compilation_cache(train_cache):  # pylint: disable=redefined-outer-name
 
 
 @pytest.fixture(scope='session')
-def train_reference(tmp_path_factory, worker_id, train_cache):  # pylint: disable=redefined-outer-name
+def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined-outer-name
   """One uninterrupted single-process, single-device train.py run of the tiny config for train_runs.STEPS
   steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, by the first
   test process that asks (the others wait for it on a lock and read the same run)."""
   import fcntl
   import train_runs
-  root = _session_dir(tmp_path_factory, worker_id)
+  root = _session_dir(tmp_path_factory)
   workdir = root / 'train_reference'
   with open(root / 'train_reference.lock', 'w') as lock:
     fcntl.flock(lock, fcntl.LOCK_EX)

@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 
+from mixri_jax.evaluate import tables
 from mixri_jax.files import atomic_write, read_json_lines
 
 ROTATION_WITHIN_DEG = 15.0
@@ -139,20 +140,20 @@ def read_records(path: str) -> list[dict]:
   return read_json_lines(path)
 
 
+# The report's columns: (header, summary field, decimals).
+COLUMNS = (('ok', 'num_ok', 0), ('detections', 'num_detections', 0), ('no pose', 'num_no_pose', 0),
+           ('no gt', 'num_no_gt', 0), ('rot deg', 'rot_deg_median', 2), ('<=15deg', 'rot_within_15deg', 3),
+           ('xy mm', 'xy_mm_median', 1), ('xy %', 'xy_pct_median', 1), ('z mm', 'z_mm_median', 1),
+           ('z %', 'z_pct_median', 1), ('inliers', 'inliers_median', 0), ('reproj px', 'reproj_px_median', 2))
+
+
 def format_summary(summary: dict, name: str = 'all') -> str:
-  """One line of a summary: counts, then the medians."""
-  def number(value, digits=1):
-    return '-' if value is None else f'{value:.{digits}f}'
-  return (f'{name:>10s} {summary["num_ok"]:5d}/{summary["num_detections"]:<5d} no pose {summary["num_no_pose"]:3d} '
-          f'no gt {summary["num_no_gt"]:3d} | rot {number(summary["rot_deg_median"], 2):>6s} deg '
-          f'(<=15: {number(summary["rot_within_15deg"], 3)}) | xy {number(summary["xy_mm_median"])} mm '
-          f'({number(summary["xy_pct_median"])} %) | z {number(summary["z_mm_median"])} mm '
-          f'({number(summary["z_pct_median"])} %) | inliers {number(summary["inliers_median"], 0)} '
-          f'reproj {number(summary["reproj_px_median"], 2)} crop px')
+  """A summary as a one-row table under its header."""
+  return tables.format_table([(name, summary)], COLUMNS, 'detections of')
 
 
 def format_report(errors: dict) -> str:
-  """The per-object lines and the overall one (medians over detections with a pose and a gt instance)."""
-  lines = ['errors (medians over detections with a pose and a gt instance; no symmetry handling):']
-  lines += [format_summary(s, f'obj {o}') for o, s in errors['per_object'].items()]
-  return '\n'.join(lines + [format_summary(errors['overall'])])
+  """The per-object rows and the overall one (medians over detections with a pose and a gt instance)."""
+  rows = [(f'obj {o}', s) for o, s in errors['per_object'].items()] + [('all', errors['overall'])]
+  return '\n'.join(['errors (medians over detections with a pose and a gt instance; no symmetry handling; '
+                    'reprojection in crop pixels):', tables.format_table(rows, COLUMNS, '')])

@@ -15,7 +15,7 @@ import ml_collections
 from absl import logging
 
 from mixri_jax.config import check_values
-from mixri_jax.evaluate import error_report
+from mixri_jax.evaluate import error_report, tables
 from mixri_jax.evaluate.network import load_params
 from mixri_jax.evaluate.run import BopEvaluator, needs_network, output_split
 from mixri_jax.files import atomic_write
@@ -166,21 +166,14 @@ def write_summary(path: str, rows: list[dict]) -> None:
   atomic_write(path, lambda f: f.write(text.getvalue().encode()))
 
 
+# The summary's columns: (header, row field, decimals).
+SUMMARY_COLUMNS = (('AR', 'AR', 4), ('VSD', 'AR_VSD', 4), ('MSSD', 'AR_MSSD', 4), ('MSPD', 'AR_MSPD', 4),
+                   ('s/image', 'seconds_per_image', 3), ('seconds', 'seconds', 1), ('rot deg', 'rot_deg_median', 2),
+                   ('<=15deg', 'rot_within_15deg', 3), ('xy mm', 'xy_mm_median', 1), ('z mm', 'z_mm_median', 1),
+                   ('xy %', 'xy_pct_median', 1), ('z %', 'z_pct_median', 1), ('inliers', 'inliers_median', 0))
+
+
 def format_summary(rows: list[dict]) -> str:
-  """The summary as an aligned table, one line per setting."""
-  def number(value, digits=4):
-    return '-' if value is None else f'{value:.{digits}f}'
-  width = max(len('setting'), *(len(r['setting']) for r in rows))
-  lines = [f'{"setting":{width}s}     AR    VSD   MSSD   MSPD  s/image  seconds   rot deg  <=15deg  '
-           f'xy mm  z mm   xy %   z %  inliers']
-  for r in rows:
-    if 'AR' not in r:
-      lines.append(f'{r["setting"]:{width}s}  failed: {r.get("error")}')
-      continue
-    lines.append(f'{r["setting"]:{width}s} {number(r["AR"])} {number(r.get("AR_VSD"))} {number(r["AR_MSSD"])} '
-                 f'{number(r["AR_MSPD"])} {number(r["seconds_per_image"], 3):>8s} {r["seconds"]:8.1f} '
-                 f'{number(r.get("rot_deg_median"), 2):>9s} {number(r.get("rot_within_15deg"), 3):>8s} '
-                 f'{number(r.get("xy_mm_median"), 1):>6s} {number(r.get("z_mm_median"), 1):>5s} '
-                 f'{number(r.get("xy_pct_median"), 1):>6s} {number(r.get("z_pct_median"), 1):>5s} '
-                 f'{number(r.get("inliers_median"), 0):>8s}')
-  return '\n'.join(lines)
+  """The summary as an aligned table, one line per setting (a setting that failed: its error)."""
+  return tables.format_table([(r['setting'], r if 'AR' in r else {'failed': r.get('error')}) for r in rows],
+                             SUMMARY_COLUMNS, 'setting')
