@@ -1,7 +1,7 @@
 """The embedded default training data: generated and prepared on first use, reused afterwards.
 
   SYNTHETIC/scenes-{scene name}/{train,val}/   MegaPose-GSO layout (synthetic.write_training_set)
-  SYNTHETIC/prepared-{scene name}-{sizes}/     banks/, train/, val/ (prepare.prepare_split)
+  SYNTHETIC/prepared-{scene name}-{recipe}/    banks/, train/, val/ (prepare.prepare_split)
   SYNTHETIC/bop-{test set name}/               a BOP test set of novel objects + CNOS detections
 
 SYNTHETIC is config.data.synthetic_dir, by default data/synthetic/ in the repository (git-ignored). Folder names
@@ -10,11 +10,14 @@ generation or preparation resumes where it stopped; an interrupted test set is m
 """
 import dataclasses
 import hashlib
+import json
 import os
 
 import jax
 from jax.experimental import multihost_utils
 
+from mixri_jax import schema
+from mixri_jax.config import flat_fields
 from mixri_jax.datasets.engine import bop_synthetic, scenes, synthetic
 from mixri_jax.datasets.preparation import prepare
 
@@ -97,11 +100,11 @@ def scene_name(config):
 
 
 def prepared_name(config):
-  d = config.data
-  return (f'{scene_name(config)}-r{config.image_size}-s{d.num_refs}-n{d.num_points}'
-          f'-j{d.box_jitter:g}-c{d.crop_scale:g}-m{int(d.mask_background)}-v{d.min_visib_fract:g}'
-          f'-tau{d.occlusion_tau:g}-e{d.erode_iterations}'
-          + ('' if d.reference_selection == 'fps' else f'-ref{d.reference_selection}'))
+  """The scenes' name, the crop size and a digest of every field the samples are made with (the role
+  schema.RECIPE; the split's meta.json spells them out)."""
+  fields = flat_fields(config)
+  recipe = json.dumps({name: fields[name] for name in schema.RECIPE_FIELDS}, sort_keys=True)
+  return f'{scene_name(config)}-r{config.image_size}-{hashlib.blake2b(recipe.encode(), digest_size=4).hexdigest()}'
 
 
 def ensure_scenes(config, split, progress=True):

@@ -19,7 +19,7 @@ import tqdm
 from absl import logging
 
 from mixri_jax import correspond, refs, schema
-from mixri_jax.config import upgrade_flat
+from mixri_jax.config import flat_fields, upgrade_flat
 from mixri_jax.datasets.preparation import banks as banks_lib
 from mixri_jax.datasets.formats import gso_1m, megapose_gso
 from mixri_jax.datasets.formats import shards
@@ -58,21 +58,15 @@ def bank_cache(out, source, image_size):
   return banks_lib.BankCache(os.path.join(out, 'banks'), image_size, source.load_mesh)
 
 
-
-
 def recipe(config, source_root, source):
   """What the samples of a split are made from, as meta.json holds it: {field: value}, the config's fields of
   the role schema.RECIPE (preparing into a folder made with other values is refused rather than mixing two
   recipes under one label). The source is known by its shard count and object ids; its folder is recorded but
   not compared, so that a moved source still fits."""
-  def field(name):
-    node = config
-    for part in name.split('.'):
-      node = node[part]
-    return node
+  fields = flat_fields(config)
   return {'source': os.path.abspath(source_root) if is_local(source_root) else source_root, 'num_shards': len(source.shards),
           'objects': sorted(int(obj_id) for obj_id in source.objects),
-          **{name: field(name) for name in schema.RECIPE_FIELDS}}
+          **{name: fields[name] for name in schema.RECIPE_FIELDS}}
 
 
 def check_recipe(split_dir, wanted):
