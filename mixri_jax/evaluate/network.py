@@ -8,7 +8,6 @@ import os
 import jax
 import ml_collections
 from absl import logging
-
 from etils import epath
 
 from mixri_jax import checkpoint_format
