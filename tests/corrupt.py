@@ -8,9 +8,13 @@ from mixri_jax.datasets.formats import cnos, records
 
 
 def flip_a_byte_of_the_largest_file(step_dir):
-  """Inverts one byte in the middle of the largest file under `step_dir`; the file keeps its size."""
+  """Inverts one byte in the middle of the largest array data file under `step_dir` (in a folder `d`, where
+  OCDBT keeps the arrays' bytes; the largest file of all where there is none); the file keeps its size. The
+  arrays are what the checksums guard: the metadata JSON beside them can be larger when orbax splits the data
+  over several files, and a flipped byte there fails the JSON decoder instead."""
   paths = [os.path.join(root, name) for root, _, names in os.walk(step_dir) for name in names]
-  largest = max(paths, key=os.path.getsize)
+  data = [path for path in paths if os.path.basename(os.path.dirname(path)) == 'd']
+  largest = max(data or paths, key=os.path.getsize)
   with open(largest, 'r+b') as f:
     f.seek(os.path.getsize(largest) // 2)
     byte = f.read(1)
