@@ -9,6 +9,7 @@ with status 1 (at once for an error marked `exits_at_once`, so that nothing prin
 exception raised inside a library (numpy, jax, orbax), and every other exception, is a bug and keeps its
 traceback; --verbose keeps the traceback of every error.
 """
+import logging
 import os
 import sys
 
@@ -81,6 +82,11 @@ def run(main, program: str) -> None:
 def _exit_at_once(line: str) -> None:
   """Prints `line` to stderr as the last thing the process writes and ends it with status 1 (os._exit: no
   thread runs on, no atexit handler or finaliser prints after it). The caller's finally blocks have run."""
+  # Threads still running (orbax's, finishing the failed save's other writes) may log while the line goes out:
+  # logging is switched off and its handlers held first, so that nothing they log lands after it.
+  logging.disable(logging.CRITICAL)
+  for handler in logging.getLogger().handlers:
+    handler.acquire()
   sys.stdout.flush()
   sys.stderr.write(line + '\n')
   sys.stderr.flush()
