@@ -1,10 +1,9 @@
 # Two commands set everything up on a fresh machine: `make demo` and `make test`. `make test-fast` leaves out the
-# tests marked slow (@pytest.mark.slow), for the edit-test loop: 321 s on two cores at the latest measurement
+# tests marked slow (@pytest.mark.slow), for the edit-test loop: 211 s on two cores at the latest measurement
 # (docs/BENCHMARKS.md, "The test suite"). -rs prints why a test skipped.
 # Both run the test files on TEST_WORKERS processes (pytest-xdist; a file's tests stay together, sharing their
 # module fixtures); TEST_WORKERS=0 runs them in this process. Three processes on two cores beat two (951 s against
 # 1,119 s for make test, docs/BENCHMARKS.md): much of each test is single-threaded (tracing, starting processes).
-# The fast subset alone does not gain (make test-fast 402 s against 321 s with two).
 # Both (re)build the virtual environment in .venv/ from the pinned dependencies first (requirements.lock, the
 # oldest supported versions). `make test-newest` runs the tests `test-fast` runs on the newest supported
 # releases (requirements-newest.lock, resolved on Python 3.12) in .venv-newest/, with python3.12 from PATH or
