@@ -24,6 +24,7 @@ from absl import app, flags
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from mixri_jax import schema, user_errors  # noqa: E402
+from mixri_jax.config import broken_rule  # noqa: E402
 from mixri_jax.datasets.engine import bop_synthetic, synthetic  # noqa: E402
 from mixri_jax.datasets.preparation import embedded  # noqa: E402
 
@@ -88,18 +89,14 @@ def check_flags():
   for name, flag in {'box_noise': _BOX_NOISE, 'false_positives': _FALSE_POSITIVES}.items():
     if not flag.value >= 0:  # NaN too
       raise ValueError(f'--{name}={flag.value}: must be a number >= 0')
-  values = _scene_values()
+  broken = broken_rule(_scene_values())
+  if broken is not None:
+    names, what = broken
 
-  def shown(field):
-    value = _SCENE[field].value
-    return f'--{_SCENE[field].name}={",".join(value) if isinstance(value, list) else value}'
-  for field, value in values.items():
-    what, ok = schema.RULES[field]
-    if not ok(value):
-      raise ValueError(f'{shown(field)}: must be {what}')
-  for names, what, ok in schema.CROSS_RULES:
-    if all(name in values for name in names) and not ok(values):
-      raise ValueError(f'{", ".join(shown(name) for name in names)}: must be {what}')
+    def shown(field):
+      value = _SCENE[field].value
+      return f'--{_SCENE[field].name}={",".join(value) if isinstance(value, list) else value}'
+    raise ValueError(f'{", ".join(shown(name) for name in names)}: must be {what}')
 
 
 def main(argv):

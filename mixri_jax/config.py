@@ -171,12 +171,25 @@ def flat_fields(config) -> dict:
   return found
 
 
+def broken_rule(fields: dict) -> tuple[tuple, str] | None:
+  """(the dotted names, what they must be) of the first rule the values `fields` ({dotted name: value}) break:
+  a field's own (schema.RULES), then one between fields (schema.CROSS_RULES, where `fields` holds all it names);
+  None where they break none."""
+  for name, value in fields.items():
+    what, ok = schema.RULES[name]
+    if not ok(value):
+      return (name,), what
+  for names, what, ok in schema.CROSS_RULES:
+    if all(name in fields for name in names) and not ok(fields):
+      return names, what
+  return None
+
+
 def check_value(name: str, value) -> None:
   """ValueError, one line naming the field, its value and its rule, where `value` breaks the rule of the dotted
   field `name` (schema.RULES): for a library function that takes one field's value directly."""
-  what, ok = schema.RULES[name]
-  if not ok(value):
-    raise ValueError(f'config.{name}: {value!r} is not {what}')
+  if broken_rule({name: value}):
+    raise ValueError(f'config.{name}: {value!r} is not {schema.RULES[name][0]}')
 
 
 def check_values(config) -> None:
@@ -185,11 +198,13 @@ def check_values(config) -> None:
   the schema does not have is a ValueError too, with the new name where it was renamed. Called before anything
   is built: by train_and_validate, the evaluators, the demo, aot and the refiner's trainer."""
   fields = flat_fields(config)
-  for name, value in fields.items():
+  for name in fields:
     if name not in schema.RULES:
       raise ValueError(f'config.{name}: ' + (renamed(name) or 'no such field (mixri_jax/schema.py lists them)'))
-    check_value(name, value)
-  for names, what, ok in schema.CROSS_RULES:
-    if all(name in fields for name in names) and not ok(fields):
-      shown = ', '.join(f'config.{name}={fields[name]!r}' for name in names)
-      raise ValueError(f'{shown}: {what}')
+  broken = broken_rule(fields)
+  if broken is None:
+    return
+  names, what = broken
+  if len(names) == 1:
+    raise ValueError(f'config.{names[0]}: {fields[names[0]]!r} is not {what}')
+  raise ValueError(f'{", ".join(f"config.{name}={fields[name]!r}" for name in names)}: {what}')
