@@ -35,7 +35,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402  (after the path set-up, so the repository's package is found without installing)
 import numpy as np  # noqa: E402
 
-from mixri_jax import correspond, refs  # noqa: E402
+from mixri_jax import correspond, references  # noqa: E402
 from mixri_jax.datasets.engine import synthetic  # noqa: E402
 from mixri_jax.evaluate import oracle  # noqa: E402
 from mixri_jax.evaluate.network import init_params  # noqa: E402
@@ -75,8 +75,8 @@ def onboard(mesh, config, num_refs: int, seed: int):
   """Deployment onboarding: S references rendered without a bank, and their correspondences."""
   rng = np.random.default_rng(seed)
   directions = icosphere(2)[0]
-  chosen = refs.select_views(refs.view_cameras(mesh, directions, config.image_size)[1], num_refs, rng)
-  views = refs.render_views(mesh, directions[chosen], config.image_size)
+  chosen = references.select_views(references.view_cameras(mesh, directions, config.image_size)[1], num_refs, rng)
+  views = references.render_views(mesh, directions[chosen], config.image_size)
   points, uv, occ = correspond.reference_correspondences(views.depth, views.mask, views.K, views.T_m2c,
                                                          config.data.num_points, rng, config.data.occlusion_tau,
                                                          config.data.erode_iterations)
@@ -104,7 +104,7 @@ def main(argv):
   encode = jax.jit(lambda p, images: model.apply({'params': p}, images, method=MixRI.encode))
   match = jax.jit(lambda p, *inputs: model.apply({'params': p}, *inputs, method=MixRI.match))
   rng = np.random.default_rng(config.seed)
-  bank = refs.render_views(mesh, icosphere(2)[0][:1], config.image_size)
+  bank = references.render_views(mesh, icosphere(2)[0][:1], config.image_size)
 
   result = {'config': config_flags.get_config_filename(flags.FLAGS['config']), 'device': jax.devices()[0].device_kind,
             'image_size': config.image_size, 'num_points': config.data.num_points, 'batch': _BATCH.value}

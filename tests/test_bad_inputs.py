@@ -61,10 +61,10 @@ from mixri_jax.config import load_config
 from mixri_jax.datasets.formats import bop, megapose_gso, records
 from mixri_jax.datasets.engine import scenes, synthetic
 from mixri_jax.datasets.formats import shards
-from mixri_jax.datasets.preparation import banks, prepare
+from mixri_jax.datasets.preparation import prepare
 from mixri_jax.datasets.input import loader
 from mixri_jax.datasets.formats.records import FormatError
-from mixri_jax.evaluate.references import bank_cache
+from mixri_jax.references import bank_cache, cache as banks
 from mixri_jax.mesh import load_mesh
 from mixri_jax.train import checkpoints, loop
 from mixri_jax.train.metrics import MetricsWriter, read_metrics

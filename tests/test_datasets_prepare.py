@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from array_record.python import array_record_module
 
-from mixri_jax import refs
+from mixri_jax import references
 from mixri_jax.config import load_config
 from mixri_jax.datasets.engine import objects, scenes, synthetic, textures
 from mixri_jax.datasets.formats import shards
@@ -71,7 +71,7 @@ def test_prepared_sample_is_consistent():
   scene_config = scenes.SceneConfig(height=120, width=160, objects=(1, 1), distractors=(1, 2), depth=(0.35, 0.4),
                                     light=FLAT)
   scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
-  bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
+  bank = references.render_bank(mesh, size=config.image_size, light=FLAT)
   record = prepare.make_sample(scene, 0, shards.views_of_bank(bank), config, np.random.default_rng(0))
   visible = record['query_occ'] == 0
   assert visible.sum() >= 10
@@ -226,7 +226,7 @@ def test_mixri_plus_trains_on_the_views_around_the_querys_rotation():
                                     light=FLAT)
   scene = scenes.render_random_scene(np.random.default_rng(3), {1: mesh}, 'k', scene_config)
   config = load_config('configs/mixri_plus.py:tiny', {'image_size': 64, 'data.num_points': 32})
-  bank = refs.render_bank(mesh, size=config.image_size, light=FLAT)
+  bank = references.render_bank(mesh, size=config.image_size, light=FLAT)
   views = shards.views_of_bank(bank)
   R = np.asarray(views['T_m2c'], np.float64)[:, :3, :3]
   to_query = rotations.out_of_plane_distance(scene.instances[0].T_m2c[:3, :3][None], R)
@@ -236,7 +236,7 @@ def test_mixri_plus_trains_on_the_views_around_the_querys_rotation():
     config.data.reference_selection = choice
     ids = [prepare.make_sample(scene, 0, views, config, np.random.default_rng(seed))['ref_ids'] for seed in range(6)]
     if choice == 'nearest':
-      assert all(int(i[0]) in closest for i in ids) and all(np.array_equal(i, refs.neighbour_views(
+      assert all(int(i[0]) in closest for i in ids) and all(np.array_equal(i, references.neighbour_views(
           views['T_m2c'], int(i[0]), 3)) for i in ids)
     spreads[choice] = np.mean([to_query[i].max() for i in ids])
   assert spreads['nearest'] < 0.5 * spreads['fps']

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mixri_jax import refs
+from mixri_jax import references
 from mixri_jax.config import load_config
 from mixri_jax.datasets.formats import bop
-from mixri_jax.evaluate import batching, detections, methods, references
+from mixri_jax.evaluate import batching, detections, methods
 from mixri_jax.geometry import camera, rotations
 from mixri_jax.geometry.crops import crop_query
 from mixri_jax.geometry.icosphere import icosphere
@@ -38,9 +38,7 @@ def test_padded_jit_gives_each_item_its_own_result_and_compiles_once_per_size():
 def test_neighbour_views_start_at_the_anchor_and_are_closest_out_of_plane():
   directions = icosphere(2)[0]
   T = np.stack([rotations.look_at(0.5 * d, np.zeros(3)) for d in directions])
-  bank = refs.RefBank(rgb=np.zeros((len(T), 1, 1, 3), np.uint8), depth=np.zeros((len(T), 1, 1), np.float32),
-                      mask=np.zeros((len(T), 1, 1), bool), K=np.zeros((len(T), 3, 3)), T_m2c=T)
-  views = references.neighbour_views(bank, 10, 3)
+  views = references.neighbour_views(T, 10, 3)
   assert views[0] == 10 and len(set(views.tolist())) == 4
   angles = np.degrees(np.arccos(np.clip(directions[views[1:]] @ directions[10], -1, 1)))
   others = np.degrees(np.arccos(np.clip(np.delete(directions, views, 0) @ directions[10], -1, 1)))

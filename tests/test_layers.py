@@ -13,7 +13,7 @@ BOTTOM = {
     'checkpoint_format': ('files',), 'flops': (),
     'render': ('geometry', 'mesh'),
     'correspond': ('geometry',), 'pose': ('geometry',), 'losses': ('model',),
-    'refs': ('render', 'files'), 'vis': ('render', 'files'),
+    'vis': ('render', 'files'),
     'refine': ('checkpoint_format', 'files', 'config', 'user_errors', 'geometry', 'render'),
 }
 # The middle layer: data, the BOP scorer, training and evaluation. Each imports any bottom unit and only the
@@ -25,11 +25,12 @@ MIDDLE = {
     'datasets': (),
     'datasets.formats': (),
     'datasets.engine': ('datasets.formats',),
-    'datasets.preparation': ('datasets.engine',),
+    'datasets.preparation': ('datasets.engine', 'references'),
     'datasets.input': ('datasets.formats',),
+    'references': ('datasets.formats',),
     'bop': ('datasets.formats',),
     'train': ('datasets.input',),
-    'evaluate': ('datasets.preparation', 'bop'),
+    'evaluate': ('datasets.preparation', 'references', 'bop'),
 }
 DATASET_PACKAGES = ('formats', 'engine', 'preparation', 'input')
 # Everything else in the package (summary, demo, ...) is an entry point: it may import anything, nothing below
@@ -80,7 +81,7 @@ def package_imports():
         if isinstance(node, ast.Import):
           modules = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
-          # `from mixri_jax import refs` imports the unit refs; `from mixri_jax.x import y` the unit x.
+          # `from mixri_jax import references` imports the unit references; `from mixri_jax.x import y` the unit x.
           modules = [f'{node.module}.{alias.name}' if node.module == 'mixri_jax' else node.module
                      for alias in node.names]
         else:
@@ -131,7 +132,7 @@ def test_the_check_catches_the_imports_that_used_to_run_upward():
   assert _unit('mixri_jax.datasets.input.loader') == 'datasets.input' and _unit('mixri_jax.datasets') == 'datasets'
   assert upward([('mixri_jax/demo.py', 1, 'demo', 'train'), ('mixri_jax/evaluate/run.py', 1, 'evaluate', 'bop'),
                  ('mixri_jax/datasets/input/loader.py', 1, 'datasets.input', 'datasets.formats'),
-                 ('mixri_jax/refs.py', 1, 'refs', 'geometry')]) == []
+                 ('mixri_jax/references/bank.py', 1, 'references', 'render')]) == []
 
 
 def _project_names(path):

@@ -4,7 +4,7 @@ pose; a detection without a mask keeps the PnP pose and is counted; the box's tr
 import numpy as np
 import pytest
 
-from mixri_jax import refs
+from mixri_jax import references
 from mixri_jax.config import check_values, load_config
 from mixri_jax.datasets.engine import synthetic
 from mixri_jax.evaluate import baseline, methods, onboarding, silhouettes
@@ -18,7 +18,7 @@ def obj():
   config = load_config('configs/tiny.py')
   mesh = synthetic.generated_meshes(0, synthetic.object_ids('test', 1), texture_size=16)
   mesh = next(iter(mesh.values()))
-  return onboarding.prepare(1, mesh, refs.render_bank(mesh, size=config.image_size), config)
+  return onboarding.prepare(1, mesh, references.render_bank(mesh, size=config.image_size), config)
 
 
 def _config(**test):

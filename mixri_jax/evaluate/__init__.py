@@ -1,7 +1,7 @@
-"""Evaluation on BOP (paper 4; docs/PROTOCOL.md), in the order the data flows:
+"""Evaluation on BOP (paper 4; docs/PROTOCOL.md), in the order the data flows (the banks, the S references and
+their correspondences are mixri_jax.references'):
 
   detections.py  ground-truth visible boxes or a CNOS file, restricted to the BOP19 targets
-  references.py  the cached 162-view bank, FPS views (MixRI) or retrieved views (MixRI+), correspondences
   onboarding.py  one object ready for inference: model, bank, references, bank descriptors
   batching.py    jitted calls padded to config.test.batch_sizes (nothing recompiles)
   network.py     params from the trainer's checkpoint; forward pass and encoder as padded batches

@@ -11,9 +11,9 @@ import ml_collections
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
-from mixri_jax import refs
+from mixri_jax import references
 from mixri_jax.datasets.formats import bop
-from mixri_jax.evaluate import descriptors, references
+from mixri_jax.evaluate import descriptors
 from mixri_jax.geometry.camera import mask_box
 from mixri_jax.geometry.crops import QueryCrop, crop_query
 
@@ -32,7 +32,7 @@ class OnboardedObject:
   """
   obj_id: int
   mesh: mesh_lib.Mesh
-  bank: refs.RefBank
+  bank: references.RefBank
   fps: references.References | None = None
   descriptors: np.ndarray | None = None
   retrieved: dict = dataclasses.field(default_factory=dict)
@@ -65,7 +65,7 @@ def num_points(config: ml_collections.ConfigDict) -> int:
   return config.test.num_points or config.data.num_points
 
 
-def reference_crop(bank: refs.RefBank, view: int, config: ml_collections.ConfigDict) -> QueryCrop:
+def reference_crop(bank: references.RefBank, view: int, config: ml_collections.ConfigDict) -> QueryCrop:
   """Bank view `view` cropped as a query would be, around its mask box (docs/PROTOCOL.md, "Query crop")."""
   box = mask_box(bank.mask[view])
   return crop_query(bank.rgb[view], np.asarray(bank.K[view], np.float64), box, bank.mask[view],
@@ -83,7 +83,7 @@ def onboard(obj_id: int, dataset_dir: str, config: ml_collections.ConfigDict, ne
   return prepare(obj_id, mesh, bank, config, network)
 
 
-def prepare(obj_id: int, mesh: mesh_lib.Mesh, bank: refs.RefBank, config: ml_collections.ConfigDict,
+def prepare(obj_id: int, mesh: mesh_lib.Mesh, bank: references.RefBank, config: ml_collections.ConfigDict,
             network=None) -> OnboardedObject:
   """An object of any source ready for config.test's method: its FPS references and their correspondences
   (drawn from `object_rng(config.seed, obj_id)`), and with `network` the bank descriptors (`add_descriptors`).
@@ -92,7 +92,7 @@ def prepare(obj_id: int, mesh: mesh_lib.Mesh, bank: refs.RefBank, config: ml_col
   obj = OnboardedObject(obj_id, mesh, bank)
   if c.reference_selection == 'fps':  # the retrieval baseline retrieves among these too (test.retrieval_among)
     rng = object_rng(config.seed, obj_id)
-    views = references.fps_views(bank, c.num_refs, rng)
+    views = references.fps_views(bank.T_m2c, c.num_refs, rng)
     obj.fps = references.correspond_views(bank, views, num_points(config), rng, config.data.occlusion_tau,
                                           config.data.erode_iterations)
   if network is not None:
@@ -116,7 +116,7 @@ def per_query_references(obj: OnboardedObject, seed: int, config: ml_collections
   """test.fps_per_query: S FPS views from a start drawn for one detection (`seed`, its index in the detection
   list, so that a run is reproducible), and their correspondences; nothing is kept."""
   rng = np.random.default_rng([config.seed, obj.obj_id, 0, int(seed)])
-  views = references.fps_views(obj.bank, config.test.num_refs, rng)
+  views = references.fps_views(obj.bank.T_m2c, config.test.num_refs, rng)
   return references.correspond_views(obj.bank, views, num_points(config), rng, config.data.occlusion_tau,
                                      config.data.erode_iterations)
 
@@ -124,7 +124,7 @@ def per_query_references(obj: OnboardedObject, seed: int, config: ml_collections
 def retrieved_references(obj: OnboardedObject, anchor: int, config: ml_collections.ConfigDict):
   """MixRI+: the references around retrieved bank view `anchor` and their correspondences (cached)."""
   if anchor not in obj.retrieved:
-    views = references.neighbour_views(obj.bank, anchor, config.test.retrieval_neighbours)
+    views = references.neighbour_views(obj.bank.T_m2c, anchor, config.test.retrieval_neighbours)
     obj.retrieved[anchor] = references.correspond_views(
         obj.bank, views, num_points(config), object_rng(config.seed, obj.obj_id, anchor),
         config.data.occlusion_tau, config.data.erode_iterations)

@@ -1,6 +1,6 @@
 """Scenes + meshes -> prepared training samples (docs/DATA.md): the library behind data/prepare.py.
 
-Per object: one reference bank of 162 views at config.image_size (refs.render_bank). Per visible instance
+Per object: one reference bank of 162 views at config.image_size (references.render_bank). Per visible instance
 (visib_fract > config.data.min_visib_fract): the query crop around its jittered visible box with the background
 masked (the same crop code as evaluation), K' = M K, T_m2c, S bank views chosen by FPS from a random start, and
 the correspondences p, u, O (references) and u0, O0 (query, from the scene depth, occluders included).
@@ -18,9 +18,8 @@ import numpy as np
 import tqdm
 from absl import logging
 
-from mixri_jax import correspond, refs, schema
+from mixri_jax import correspond, references, schema
 from mixri_jax.config import flat_fields, upgrade_flat
-from mixri_jax.datasets.preparation import banks as banks_lib
 from mixri_jax.datasets.formats import gso_1m, megapose_gso
 from mixri_jax.datasets.formats import shards
 from mixri_jax.files import FormatError, exists, is_local, load_json, remove, write_json
@@ -54,8 +53,8 @@ def jitter_box(box_xywh, jitter, rng):
 
 def bank_cache(out, source, image_size):
   """The banks of prepared dataset OUT: OUT/banks/obj_<id>.npz and .views.npy (shards.bank_path,
-  shards.bank_views_path), keyed by the source's meshes (datasets/preparation/banks.py)."""
-  return banks_lib.BankCache(os.path.join(out, 'banks'), image_size, source.load_mesh)
+  shards.bank_views_path), keyed by the source's meshes (references.BankCache)."""
+  return references.BankCache(os.path.join(out, 'banks'), image_size, source.load_mesh)
 
 
 def recipe(config, source_root, source):
@@ -98,9 +97,9 @@ def make_sample(scene, instance_index, views, config, rng):
   crop = crop_query(scene.rgb, scene.K, box, instance.mask_visib, size, data.crop_scale, data.mask_background)
   depth = camera.warp_crop(scene.depth, crop.M, size, nearest=True)
   if data.reference_selection == 'nearest':  # MixRI+ (configs/mixri_plus.py): as retrieval chooses them at test time
-    ref_ids = refs.nearest_views(views['T_m2c'], instance.T_m2c[:3, :3], data.num_refs, rng)
+    ref_ids = references.nearest_views(views['T_m2c'], instance.T_m2c[:3, :3], data.num_refs, rng)
   else:
-    ref_ids = refs.select_views(views['T_m2c'], data.num_refs, rng)
+    ref_ids = references.select_views(views['T_m2c'], data.num_refs, rng)
   chosen = views[ref_ids]
   points, ref_uv, ref_occ = correspond.reference_correspondences(
       chosen['depth'], chosen['depth'] > 0, chosen['K'], chosen['T_m2c'], config.data.num_points, rng,

@@ -1,6 +1,6 @@
 """The one reference-bank cache: an object's 162-view bank on disk, keyed by what it was rendered from.
 
-  FOLDER/obj_{obj_id:06d}{suffix}.npz        refs.RefBank, compressed
+  FOLDER/obj_{obj_id:06d}{suffix}.npz        RefBank, compressed
   FOLDER/obj_{obj_id:06d}{suffix}.views.npy  the same views uncompressed (shards.views_dtype), made on request:
                                              preparation and the training loader memory-map them
   FOLDER/obj_{obj_id:06d}{suffix}.key.json   {"key", "mesh", "image_size", "files": {".npz": digest,
@@ -24,14 +24,14 @@ import tempfile
 
 from absl import logging
 
-from mixri_jax import refs
-from mixri_jax.datasets.formats import shards
-from mixri_jax.files import FormatError, copy_in, copy_out, exists, is_local, load_json, write_json
-from mixri_jax.mesh import Mesh
+from mixri_jax.datasets.formats import bop, shards
+from mixri_jax.files import FormatError, copy_in, copy_out, exists, is_local, load_json, user_cache_dir, write_json
+from mixri_jax.mesh import Mesh, load_mesh
+from mixri_jax.references.bank import RefBank, render_bank
 
 # Part of every key: bump it when render_bank or RefBank.save change what a bank of the same mesh holds.
 BANK_FORMAT = 1
-SUBDIVISIONS, DISTANCE_FACTOR = 2, 5.0  # refs.render_bank's defaults: 162 views at 5 bounding radii
+SUBDIVISIONS, DISTANCE_FACTOR = 2, 5.0  # render_bank's defaults: 162 views at 5 bounding radii
 
 
 def file_digest(path: str) -> str:
@@ -140,7 +140,7 @@ class BankCache:
     recorded = stored.get('files', {}).get(kind) if isinstance(stored.get('files'), dict) else None
     if recorded is None and kind == '.npz':
       try:
-        refs.RefBank.load(path)
+        RefBank.load(path)
       except ValueError as error:
         logging.warning('%s; rendering it again', error)
         return False
@@ -179,7 +179,7 @@ class BankCache:
       self._views.pop(obj_id, None)
       mesh = mesh if mesh is not None else self._load_mesh(obj_id)
       logging.info('rendering the reference bank of object %d (%s) into %s', obj_id, mesh.name, bank_path)
-      bank = refs.render_bank(mesh, size=self.image_size, subdivisions=SUBDIVISIONS,
+      bank = render_bank(mesh, size=self.image_size, subdivisions=SUBDIVISIONS,
                               distance_factor=DISTANCE_FACTOR)
       if not bank.mask.any():
         raise ValueError(f'{mesh.name or f"object {obj_id}"}: object {obj_id} shows in none of its {len(bank)} '
@@ -190,7 +190,7 @@ class BankCache:
       digests['.npz'], changed = file_digest(bank_path), True
     if views and not (obj_id in self._views or (not changed and self._intact(obj_id, '.views.npy', stored))):
       self._views.pop(obj_id, None)
-      shards.save_array(views_path, shards.views_of_bank(refs.RefBank.load(bank_path)))
+      shards.save_array(views_path, shards.views_of_bank(RefBank.load(bank_path)))
       digests['.views.npy'], changed = file_digest(views_path), True
     if changed:
       write_json(key_path, {'key': key, 'image_size': self.image_size, 'files': digests,
@@ -201,10 +201,10 @@ class BankCache:
     self._verified.add(obj_id)
     return key
 
-  def bank(self, obj_id: int, mesh: Mesh | None = None) -> refs.RefBank:
+  def bank(self, obj_id: int, mesh: Mesh | None = None) -> RefBank:
     """The current bank of `obj_id` (rendered and stored first where it is missing or stale)."""
     self.ensure(obj_id, mesh)
-    return refs.RefBank.load(self._here(obj_id, '.npz'))
+    return RefBank.load(self._here(obj_id, '.npz'))
 
   def views(self, obj_id: int):
     """The memory-mapped views (shards.views_dtype) of `obj_id`'s current bank."""
@@ -216,3 +216,31 @@ class BankCache:
         raise FormatError(f'{path}: views of another size than image_size {self.image_size}')
       self._views[obj_id] = views
     return self._views[obj_id]
+
+
+def bank_cache(cache_dir: str, dataset_dir: str, size: int) -> BankCache:
+  """The banks of a BOP dataset's objects: <cache_dir or DATASET_DIR/mixri_banks>/obj_{id:06d}_{size}px.npz,
+  keyed by DATASET_DIR/models/obj_{id:06d}.ply (BankCache).
+
+  A shared cache_dir gets one sub-folder per dataset, so equal object ids of two datasets never collide.
+  """
+  if cache_dir:
+    folder = os.path.join(cache_dir, os.path.basename(os.path.normpath(dataset_dir)))
+  else:
+    folder = os.path.join(dataset_dir, 'mixri_banks')
+  return BankCache(folder, size, lambda obj_id: load_mesh(bop.model_path(dataset_dir, obj_id), scale=bop.MM),
+                   suffix=f'_{size}px')
+
+
+def default_cache_root() -> str:
+  """Where the banks of one's own meshes are kept without config.test.bank_cache: $XDG_CACHE_HOME/mixri-jax/banks
+  (~/.cache/mixri-jax/banks)."""
+  return user_cache_dir('banks')
+
+
+def mesh_bank(mesh: Mesh, cache_root: str, size: int) -> RefBank:
+  """The bank of a mesh of one's own (evaluate/estimator.py, predict): CACHE_ROOT/<mesh digest>/obj_000000_{size}px.npz,
+  one folder per mesh content, so that any file or label with the same mesh reuses it and an edited mesh is
+  rendered again (BankCache's key)."""
+  folder = os.path.join(cache_root or default_cache_root(), mesh.digest[:32])
+  return BankCache(folder, size, lambda obj_id: mesh, suffix=f'_{size}px').bank(0, mesh)

@@ -1,4 +1,4 @@
-"""Reference images (supp. A.2; docs/PROTOCOL.md): a bank of 162 rendered views per object, stored in one file, and FPS selection.
+"""Reference images (supp. A.2; docs/PROTOCOL.md): a bank of 162 rendered views per object, stored in one file.
 
 Each view looks at the centre of the object's bounding sphere from a vertex of the icosphere, with no in-plane
 roll, at `distance_factor` sphere radii, and with the focal length that makes the sphere's silhouette touch
@@ -6,7 +6,7 @@ the image's edges: no crop is needed, and a point of the object always projects 
 
 For deployment the S views can be rendered without a bank:
   directions = icosphere(2)[0]
-  chosen = select_views(view_cameras(mesh, directions)[1], S, rng)
+  chosen = references.select_views(view_cameras(mesh, directions)[1], S, rng)
   refs = render_views(mesh, directions[chosen])
 """
 import dataclasses
@@ -16,8 +16,8 @@ import zipfile
 import numpy as np
 
 from mixri_jax.files import atomic_write
-from mixri_jax.geometry.icosphere import farthest_point_sampling, icosphere
-from mixri_jax.geometry.rotations import look_at, out_of_plane_distance
+from mixri_jax.geometry.icosphere import icosphere
+from mixri_jax.geometry.rotations import look_at
 from mixri_jax.mesh import Mesh
 from mixri_jax.render import Light, render_scene
 
@@ -114,35 +114,3 @@ def render_bank(mesh: Mesh, size: int = 224, subdivisions: int = 2, distance_fac
                 light: Light | None = None) -> RefBank:
   """The reference bank: one view per icosphere vertex (162 for subdivisions=2, in icosphere order)."""
   return render_views(mesh, icosphere(subdivisions)[0], size, distance_factor, light)
-
-
-def neighbour_views(T_m2c: np.ndarray, anchor: int, neighbours: int) -> np.ndarray:
-  """MixRI+'s references: view `anchor` and the `neighbours` views closest to it in out-of-plane distance.
-
-  T_m2c: [V, 4, 4] poses of the candidate views. Returns [1 + neighbours] int64 indices, the anchor first.
-  """
-  R = np.asarray(T_m2c, np.float64)[:, :3, :3]
-  distance = out_of_plane_distance(R[anchor][None], R)
-  distance[anchor] = -1.0  # the anchor itself comes first even where another view ties at distance 0
-  return np.argsort(distance, kind='stable')[:1 + neighbours].astype(np.int64)
-
-
-def nearest_views(T_m2c: np.ndarray, R_query: np.ndarray, num_views: int, rng: np.random.Generator,
-                  candidates: int = 3) -> np.ndarray:
-  """References chosen as MixRI+ chooses them at test time, for training: an anchor drawn among the
-  `candidates` views closest out of plane to the query's rotation R_query [3, 3] (retrieval finds a close view,
-  not always the closest), then its num_views - 1 nearest neighbours (`neighbour_views`). Returns [S] int64."""
-  R = np.asarray(T_m2c, np.float64)[:, :3, :3]
-  distance = out_of_plane_distance(np.asarray(R_query, np.float64)[None], R)
-  anchor = int(np.argsort(distance, kind='stable')[int(rng.integers(candidates))])
-  return neighbour_views(T_m2c, anchor, num_views - 1)
-
-
-def select_views(T_m2c: np.ndarray, num_views: int, rng: np.random.Generator) -> np.ndarray:
-  """S views by farthest point sampling on the out-of-plane distance, from a random first view.
-
-  T_m2c: [V, 4, 4] poses of the candidate views; rng: seeded per inference. Returns indices [S] int64.
-  """
-  R = np.asarray(T_m2c, dtype=np.float64)[:, :3, :3]
-  distances = out_of_plane_distance(R[:, None], R[None, :])
-  return farthest_point_sampling(distances, num_views, rng)
