@@ -28,7 +28,7 @@ import ml_collections
 from mixri_jax import checkpoint_format
 from mixri_jax.evaluate.network import restore_params
 from mixri_jax.model import MixRI
-from mixri_jax.train.metrics import read_metrics
+from mixri_jax.run_store import RunStore
 
 REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DIRECTORY = os.path.join(REPOSITORY, 'pretrained')
@@ -61,7 +61,7 @@ def _commit() -> str | None:
 def validation_at(workdir: str, step: int) -> dict | None:
   """The newest record of WORKDIR/metrics.jsonl at or before `step` with validation metrics (val_*, bop_*):
   {'step': ..., name: value}; None where there is none."""
-  for record in reversed(read_metrics(workdir)):
+  for record in reversed(RunStore(workdir).read_metrics()):
     scores = {k: v for k, v in record.items() if k.startswith(('val_', 'bop_'))}
     if record['step'] <= step and scores:
       return {'step': record['step'], **scores}

@@ -67,10 +67,11 @@ from mixri_jax.datasets.formats.records import FormatError
 from mixri_jax.references import bank_cache, cache as banks
 from mixri_jax.mesh import load_mesh
 from mixri_jax.train import checkpoints, loop
-from mixri_jax.train.metrics import MetricsWriter, read_metrics
+from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.state import TrainState
 from mixri_jax.train import workdir_lock
 from mixri_jax.train.workdir_lock import WorkdirLock, WorkdirLocked
+from mixri_jax.run_store import RunStore
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, 'configs', 'tiny.py')
@@ -359,7 +360,7 @@ def test_a_resume_may_change_the_learning_rate_and_says_so(tmp_path, caplog):
   os.makedirs(workdir / 'checkpoints' / '3')
   (workdir / 'config.json').write_text(load_config(TINY).to_json_best_effort(indent=2))
   with caplog.at_level(logging.WARNING):
-    loop.check_resume_config(load_config(TINY, {'optim.learning_rate': 1e-5, 'log_every': 7}), workdir)
+    loop.check_resume_config(load_config(TINY, {'optim.learning_rate': 1e-5, 'log_every': 7}), RunStore(workdir))
   assert 'optim.learning_rate=0.001 there, 1e-05 now' in caplog.text and 'log_every' in caplog.text
 
 
@@ -380,7 +381,7 @@ def test_a_run_recorded_before_the_config_renames_resumes(tmp_path, caplog):
   assert 'num_refs' in recorded and 'references' in recorded['eval'] and 'references' in recorded['data']
   (workdir / 'config.json').write_text(json.dumps(recorded))
   with caplog.at_level(logging.WARNING):
-    loop.check_resume_config(load_config(TINY), workdir)
+    loop.check_resume_config(load_config(TINY), RunStore(workdir))
   assert 'resuming with changed settings' not in caplog.text
 
 
@@ -412,7 +413,7 @@ def test_a_config_file_that_sets_a_field_under_its_old_name_is_told_the_new_one(
 
 def test_a_second_run_on_a_workdir_is_refused_naming_the_first(tmp_path):
   workdir = str(tmp_path / 'run')
-  with WorkdirLock(workdir):
+  with WorkdirLock(RunStore(workdir)):
     with pytest.raises(WorkdirLocked, match=f'in use by pid {os.getpid()} on host {socket.gethostname()}'):
       loop.train_and_validate(load_config(TINY), workdir, str(tmp_path / 'unused'))
     assert os.listdir(workdir) == ['lock']  # the refused run wrote nothing
@@ -425,12 +426,12 @@ def test_a_stale_lock_of_a_dead_process_is_taken_over_with_a_warning(tmp_path, c
   lock_path = tmp_path / 'lock'
   lock_path.write_text(json.dumps({'pid': dead.pid, 'host': socket.gethostname(), 'since': 'then'}))
   with caplog.at_level(logging.WARNING):
-    with WorkdirLock(str(tmp_path)):
+    with WorkdirLock(RunStore(str(tmp_path))):
       assert json.loads(lock_path.read_text())['pid'] == os.getpid()
   assert f'taking over the lock of pid {dead.pid}' in caplog.text and not lock_path.exists()
   lock_path.write_text(json.dumps({'pid': dead.pid, 'host': 'another-host', 'since': 'then'}))
   with pytest.raises(WorkdirLocked, match=f'pid {dead.pid} on host another-host'):
-    WorkdirLock(str(tmp_path)).acquire()  # another host's pid cannot be checked from here: never taken over
+    WorkdirLock(RunStore(str(tmp_path))).acquire()  # another host's pid cannot be checked from here: never taken over
 
 
 @pytest.mark.parametrize('content', [b'', b'\0' * 60], ids=['killed between create and write', 'power loss'])
@@ -438,11 +439,11 @@ def test_a_lock_file_a_crash_left_unreadable_is_taken_over_once_it_is_old(tmp_pa
   lock_path = tmp_path / 'lock'
   lock_path.write_bytes(content)
   with pytest.raises(WorkdirLocked, match='in use by an unreadable lock file'):  # a live run may be writing it
-    WorkdirLock(str(tmp_path)).acquire()
+    WorkdirLock(RunStore(str(tmp_path))).acquire()
   made = time.time() - workdir_lock.TORN_AFTER_S - 5
   os.utime(lock_path, (made, made))
   with caplog.at_level(logging.WARNING):
-    with WorkdirLock(str(tmp_path)):
+    with WorkdirLock(RunStore(str(tmp_path))):
       assert json.loads(lock_path.read_text())['pid'] == os.getpid()
   assert f'{lock_path}: taking over a lock file that cannot be read' in caplog.text and not lock_path.exists()
 
@@ -452,16 +453,16 @@ def test_a_lock_file_a_crash_left_unreadable_is_taken_over_once_it_is_old(tmp_pa
 @pytest.mark.parametrize('tail', [b'{"step": 4, "val_lo', b'\0' * 64], ids=['killed mid-write', 'power loss'])
 def test_a_metrics_log_cut_by_a_crash_resumes_and_exports_with_a_warning(tmp_path, caplog, tail):
   workdir, path = str(tmp_path), tmp_path / 'metrics.jsonl'
-  writer = MetricsWriter(workdir, resume_step=0)
+  writer = MetricsWriter(RunStore(workdir), resume_step=0)
   writer.write(2, {'loss': 1.0})
   writer.write(3, {'loss': 0.5, 'val_loss': 0.7})
   with open(path, 'ab') as f:
     f.write(tail)
   with caplog.at_level(logging.WARNING):
     assert pretrained.validation_at(workdir, 5) == {'step': 3, 'val_loss': 0.7}  # the export's provenance
-    MetricsWriter(workdir, resume_step=3).write(4, {'loss': 0.25})  # the resumed run
+    MetricsWriter(RunStore(workdir), resume_step=3).write(4, {'loss': 0.25})  # the resumed run
   assert f'{path}: line 3 cut short or NUL bytes' in caplog.text
-  assert [r['step'] for r in read_metrics(workdir)] == [2, 3, 4] and b'\0' not in path.read_bytes()
+  assert [r['step'] for r in RunStore(workdir).read_metrics()] == [2, 3, 4] and b'\0' not in path.read_bytes()
 
 
 # ------------------------------------------------------------------------------------------------ checkpoints
@@ -476,7 +477,7 @@ ABSTRACT = jax.eval_shape(lambda: _state(0))
 
 
 def _saved(workdir, steps=(3, 6)):
-  manager = checkpoints.make_manager(workdir, keep=3)
+  manager = checkpoints.make_manager(RunStore(workdir), keep=3)
   for step in steps:
     checkpoints.save(manager, _state(step))
   manager.wait_until_finished()
@@ -488,7 +489,7 @@ def test_flipped_bytes_in_a_checkpoint_are_caught_and_the_previous_one_restored(
   manager = _saved(str(tmp_path))
   flip_a_byte_of_the_largest_file(tmp_path / 'checkpoints' / '6')
   with caplog.at_level(logging.WARNING):
-    state, next_batch = checkpoints.restore_latest(checkpoints.make_manager(str(tmp_path), keep=3), ABSTRACT)
+    state, next_batch = checkpoints.restore_latest(checkpoints.make_manager(RunStore(str(tmp_path)), keep=3), ABSTRACT)
   assert next_batch == 3 and int(state.step) == 3
   assert checkpoints.checksums(state) == checkpoints.checksums(_state(3))  # the good one, intact
   assert 'checkpoint 6' in caplog.text and 'differ from the checksums' in caplog.text
@@ -507,15 +508,15 @@ class _KeyedState(NamedTuple):
 
 @pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_a_checkpoint_saved_with_the_old_random_key_resumes_verified(tmp_path):
-  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  manager = checkpoints.make_manager(RunStore(str(tmp_path)), keep=3)
   checkpoints.save(manager, _KeyedState(*_state(3), rng=jax.random.PRNGKey(3)))
   manager.wait_until_finished()
-  state, next_batch = checkpoints.restore_latest(checkpoints.make_manager(str(tmp_path), keep=3), ABSTRACT)
+  state, next_batch = checkpoints.restore_latest(checkpoints.make_manager(RunStore(str(tmp_path)), keep=3), ABSTRACT)
   assert next_batch == 3 and type(state) is TrainState
   assert checkpoints.checksums(state) == checkpoints.checksums(_state(3))
   flip_a_byte_of_the_largest_file(tmp_path / 'checkpoints' / '3')  # and its checksums are still checked
   with pytest.raises(checkpoints.NoReadableCheckpoint):
-    checkpoints.restore_latest(checkpoints.make_manager(str(tmp_path), keep=3), ABSTRACT)
+    checkpoints.restore_latest(checkpoints.make_manager(RunStore(str(tmp_path)), keep=3), ABSTRACT)
   manager.close()
   gc.collect()
 
@@ -544,7 +545,7 @@ def test_a_checkpoint_save_that_fails_in_the_background_is_one_line(tmp_path, mo
   line = user_errors.message(error.value)
   assert line is not None and '\n' not in line and 'No space left on device' in line and str(tmp_path) in line
   monkeypatch.undo()
-  assert checkpoints.restore_latest(checkpoints.make_manager(str(tmp_path), keep=3), ABSTRACT)[1] == 3
+  assert checkpoints.restore_latest(checkpoints.make_manager(RunStore(str(tmp_path)), keep=3), ABSTRACT)[1] == 3
   manager.close()
   gc.collect()
 
@@ -555,6 +556,7 @@ _FAILING_SAVE = textwrap.dedent('''
     sys.path.insert(0, {tests!r})
     from test_bad_inputs import _state
     from mixri_jax import user_errors
+    from mixri_jax.run_store import RunStore
     from mixri_jax.train import checkpoints
 
     sys.unraisablehook = checkpoints.quiet_closed_loops(sys.unraisablehook)  # as train.py sets it
@@ -563,7 +565,7 @@ _FAILING_SAVE = textwrap.dedent('''
       raise OSError(28, 'No space left on device')
 
     def main(argv):
-      manager = checkpoints.make_manager({workdir!r}, keep=3)
+      manager = checkpoints.make_manager(RunStore({workdir!r}), keep=3)
       try:  # as the training loop saves
         checkpoints.save(manager, _state(3))
         checkpoints.wait(manager)
@@ -606,9 +608,10 @@ _KILLED_SAVE = textwrap.dedent('''
     from orbax.checkpoint._src.handlers import json_checkpoint_handler
     sys.path.insert(0, {tests!r})
     from test_bad_inputs import _state
+    from mixri_jax.run_store import RunStore
     from mixri_jax.train import checkpoints
 
-    manager = checkpoints.make_manager({workdir!r}, keep=3)
+    manager = checkpoints.make_manager(RunStore({workdir!r}), keep=3)
     checkpoints.save(manager, _state(3))
     manager.wait_until_finished()
 
@@ -633,7 +636,7 @@ def test_sigkill_during_a_checkpoint_save_loses_only_that_save(tmp_path):
   run.send_signal(signal.SIGKILL)
   assert run.wait() == -signal.SIGKILL, run.stderr.read()[-3000:]
   assert any('tmp' in name for name in os.listdir(os.path.join(workdir, 'checkpoints')))  # the cut save
-  manager = checkpoints.make_manager(workdir, keep=3)
+  manager = checkpoints.make_manager(RunStore(workdir), keep=3)
   state, next_batch = checkpoints.restore_latest(manager, ABSTRACT)
   assert next_batch == 3 and checkpoints.checksums(state) == checkpoints.checksums(_state(3))
   manager.wait_until_finished()

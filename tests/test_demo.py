@@ -24,6 +24,7 @@ from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine.network import init_variables
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
+from mixri_jax.run_store import RunStore
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, 'configs', 'tiny.py')
@@ -36,7 +37,7 @@ def workdir(tmp_path_factory):
   """A training directory whose only checkpoint (step 7) holds the tiny model's initial params."""
   config = load_config(TINY)
   path = str(tmp_path_factory.mktemp('run'))
-  manager = checkpoints.make_manager(path, keep=1)
+  manager = checkpoints.make_manager(RunStore(path), keep=1)
   checkpoints.save(manager, TrainState(jnp.int32(7), init_params(MixRI(config.model), config), ()))
   manager.wait_until_finished()
   manager.close()

@@ -21,6 +21,7 @@ from mixri_jax.evaluate.network import init_params, load_params, restore_params
 from mixri_jax.model import MixRI
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
+from mixri_jax.run_store import RunStore
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = [pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning'),
@@ -48,7 +49,7 @@ def _params(model, config, step):
 
 
 def _workdir(path, model, config, steps=(3, 7)):
-  manager = checkpoints.make_manager(str(path), keep=5)
+  manager = checkpoints.make_manager(RunStore(str(path)), keep=5)
   for step in steps:
     checkpoints.save(manager, TrainState(jnp.int32(step), _params(model, config, step), ()))
   manager.wait_until_finished()

@@ -26,6 +26,7 @@ from mixri_jax.model import MixRI
 from mixri_jax.model.grid import cells_to_pixels, soft_argmax
 from mixri_jax.train import checkpoints
 from mixri_jax.train.state import TrainState
+from mixri_jax.run_store import RunStore
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ONE_BATCH_SIZE = {'test.batch_sizes': (4,)}  # one compiled shape per function keeps the module fast
@@ -50,7 +51,7 @@ def params():
 def workdir(tmp_path_factory, params):
   """A training directory whose only checkpoint (step 7) holds the untrained params."""
   path = str(tmp_path_factory.mktemp('run'))
-  manager = checkpoints.make_manager(path, keep=1)
+  manager = checkpoints.make_manager(RunStore(path), keep=1)
   checkpoints.save(manager, TrainState(jnp.int32(7), params, ()))
   manager.wait_until_finished()
   manager.close()

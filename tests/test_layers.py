@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BOTTOM = {
     'geometry': (), 'mesh': (), 'schema': (), 'config': ('schema',), 'files': (), 'user_errors': ('config',),
     'model': (), 'batch': (),
-    'checkpoint_format': ('files',), 'flops': (),
+    'checkpoint_format': ('files',), 'run_store': ('config', 'files'), 'flops': (),
     'render': ('geometry', 'mesh'),
     'correspond': ('geometry',), 'pose': ('geometry',), 'losses': ('model',),
     'vis': ('render', 'files'),

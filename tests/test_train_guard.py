@@ -12,7 +12,7 @@ import pytest
 
 from mixri_jax.config import load_config
 from mixri_jax.train import loop, step
-from mixri_jax.train.metrics import read_metrics
+from mixri_jax.run_store import RunStore
 from random_batch import random_batch
 
 POISONED_FROM = 3  # index of the first global batch whose ground truth is infinite: step 4 fails
@@ -72,5 +72,5 @@ def test_non_finite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pa
   with pytest.raises(loop.NonFiniteError, match=r'step 4: loss inf.*last good checkpoint is step 2'):
     loop.train_and_validate(config, workdir, config.data.dataset_dir)
   assert sorted(os.listdir(os.path.join(workdir, 'checkpoints'))) == ['2']
-  assert [r['step'] for r in read_metrics(workdir)] == [1, 2, 3]
+  assert [r['step'] for r in RunStore(workdir).read_metrics()] == [1, 2, 3]
   assert not os.path.exists(os.path.join(workdir, 'lock'))  # the stopped run released its workdir

@@ -11,9 +11,10 @@ import pytest
 
 from mixri_jax.config import load_config
 from mixri_jax.train import checkpoints, distributed
-from mixri_jax.train.metrics import MetricsWriter, read_metrics
+from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
 from mixri_jax.train.state import TrainState
+from mixri_jax.run_store import RunStore
 
 CONFIGS = os.path.join(os.path.dirname(__file__), '..', 'configs')
 
@@ -62,7 +63,7 @@ def _state(value):
 # that make reads fail collect them before they end, so that the warning is filtered here and not elsewhere.
 @pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, caplog):
-  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  manager = checkpoints.make_manager(RunStore(str(tmp_path)), keep=3)
   for step in (3, 6):
     checkpoints.save(manager, _state(step))
   manager.wait_until_finished()
@@ -71,7 +72,7 @@ def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, c
     for name in files:  # every file of the newest checkpoint cut to half its length
       path = os.path.join(root, name)
       os.truncate(path, os.path.getsize(path) // 2)
-  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  manager = checkpoints.make_manager(RunStore(str(tmp_path)), keep=3)
   with caplog.at_level(logging.WARNING):
     state, next_batch = checkpoints.restore_latest(manager, jax.eval_shape(lambda: _state(0)))
   assert next_batch == 3 and int(state.step) == 3 and float(state.params['w'][0, 0]) == 3.0
@@ -85,7 +86,7 @@ def test_truncated_latest_checkpoint_warns_and_restores_the_previous(tmp_path, c
 
 @pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
 def test_no_readable_checkpoint_stops_instead_of_starting_over(tmp_path):
-  manager = checkpoints.make_manager(str(tmp_path), keep=3)
+  manager = checkpoints.make_manager(RunStore(str(tmp_path)), keep=3)
   checkpoints.save(manager, _state(3))
   manager.wait_until_finished()
   other_shapes = jax.eval_shape(lambda: _state(0)._replace(params={'w': jnp.zeros((5, 5))}))
@@ -96,13 +97,13 @@ def test_no_readable_checkpoint_stops_instead_of_starting_over(tmp_path):
 
 
 def test_metrics_of_a_resumed_run_replace_those_after_its_checkpoint(tmp_path):
-  writer = MetricsWriter(str(tmp_path), resume_step=0)
+  writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=0)
   for step in range(1, 6):
     writer.write(step, {'loss': 1.0 / step})
   writer.write(6, {})
-  writer = MetricsWriter(str(tmp_path), resume_step=3)
+  writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=3)
   writer.write(4, {'loss': float('nan')})
-  assert [(r['step'], r['loss']) for r in read_metrics(str(tmp_path))] == [(1, 1.0), (2, 0.5), (3, 1 / 3), (4, None)]
+  assert [(r['step'], r['loss']) for r in RunStore(str(tmp_path)).read_metrics()] == [(1, 1.0), (2, 0.5), (3, 1 / 3), (4, None)]
 
 
 def test_process_settings_come_from_the_config_then_the_environment_then_jax_itself(monkeypatch):
@@ -151,16 +152,16 @@ def _tensorboard_scalars(workdir):
 
 def test_tensorboard_events_hold_the_logged_scalars_and_a_resume_purges_the_lost_steps(tmp_path):
   pytest.importorskip('tensorboardX', reason='tensorboardX (the optional tensorboard dependency) is not installed')
-  writer = MetricsWriter(str(tmp_path), resume_step=0, tensorboard=True)
+  writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=0, tensorboard=True)
   for step in (1, 2, 3):
     writer.write(step, {'loss': 1.0 / step, 'lr': 0.5})
   writer.close()
-  writer = MetricsWriter(str(tmp_path), resume_step=2, tensorboard=True)  # steps after 2 are written again
+  writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=2, tensorboard=True)  # steps after 2 are written again
   writer.write(3, {'loss': 0.125})
   writer.close()
   assert _tensorboard_scalars(str(tmp_path)) == {
       ('loss', 1): 1.0, ('lr', 1): 0.5, ('loss', 2): 0.5, ('lr', 2): 0.5, ('loss', 3): 0.125}
-  assert [r['step'] for r in read_metrics(str(tmp_path))] == [1, 2, 3]  # metrics.jsonl beside it, unchanged
+  assert [r['step'] for r in RunStore(str(tmp_path)).read_metrics()] == [1, 2, 3]  # metrics.jsonl beside it, unchanged
 
 
 def test_without_a_cluster_auto_detection_leaves_a_single_process(monkeypatch):

@@ -17,7 +17,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 
 from mixri_jax.files import read_json_lines  # noqa: E402
-from mixri_jax.train.metrics import read_metrics  # noqa: E402
+from mixri_jax.run_store import RunStore  # noqa: E402
 
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Training directory with metrics.jsonl.', required=True)
 _OUT = flags.DEFINE_string('out', None, 'The png to write.', required=True)
@@ -38,7 +38,7 @@ def read_ar(path):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
-  records = read_metrics(_WORKDIR.value)
+  records = RunStore(_WORKDIR.value).read_metrics()
   train = [r for r in records if 'loss' in r]
   val = [r for r in records if 'val_loss' in r]
   labels = _AR_LABELS.value or [os.path.basename(path) for path in _AR.value]

@@ -14,8 +14,9 @@ from mixri_jax import checkpoint_format
 from mixri_jax.batch import initial_params
 from mixri_jax.config import check_trained_config
 from mixri_jax.evaluate.batching import PaddedJit, eval_devices
-from mixri_jax.files import exists, is_local, load_json
+from mixri_jax.files import exists, load_json
 from mixri_jax.model import MixRI
+from mixri_jax.run_store import RunStore
 
 
 def init_params(model: MixRI, config: ml_collections.ConfigDict):
@@ -34,12 +35,12 @@ def load_params(source: str, config: ml_collections.ConfigDict, step: int | None
     (`restore_params`, whose FileNotFoundError names a WORKDIR without checkpoints; -1 for a random
     initialisation there where config.test.random_init is set).
   Local or gs://."""
-  path = epath.Path(source)
-  if path.parent.name == 'checkpoints' and path.name.isdigit():
-    if step is not None and step != int(path.name):
-      raise ValueError(f'{source}: a checkpoint of step {path.name}, but step {step} was asked for')
-    return restore_params(MixRI(config.model), config, os.fspath(path.parent.parent), int(path.name))
-  if not (source.endswith('.msgpack') or (exists(source) and not path.is_dir())):
+  checkpoint = RunStore.of_checkpoint(source)
+  if checkpoint is not None:
+    if step is not None and step != checkpoint[1]:
+      raise ValueError(f'{source}: a checkpoint of step {checkpoint[1]}, but step {step} was asked for')
+    return restore_params(MixRI(config.model), config, str(checkpoint[0]), checkpoint[1])
+  if not (source.endswith('.msgpack') or (exists(source) and not epath.Path(source).is_dir())):
     return restore_params(MixRI(config.model), config, source, step)
   if step is not None:
     raise ValueError(f'{source}: a params file has no steps; a step is read from a training run\'s workdir')
@@ -74,11 +75,12 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   beside the training never removes or moves the trainer's saves. With no checkpoint: a random initialisation
   (step -1) when config.test.random_init is set, else FileNotFoundError naming the directory.
   """
-  root = epath.Path(os.path.abspath(workdir) if is_local(workdir) else workdir)
-  directory, recorded = os.fspath(root / 'checkpoints'), os.fspath(root / 'config.json')
-  has_checkpoints = epath.Path(directory).is_dir()
-  if has_checkpoints and exists(recorded):
-    check_trained_config(load_json(recorded), config, recorded)
+  store = RunStore(workdir)
+  directory = os.fspath(store.checkpoints)
+  has_checkpoints = store.checkpoints.is_dir()
+  recorded = store.read_config() if has_checkpoints else None
+  if recorded is not None:
+    check_trained_config(recorded, config, str(store.config_path))
   steps = []
   if has_checkpoints:
     manager = checkpoint_format.read_only_manager(directory)

@@ -28,6 +28,7 @@ from mixri_jax.evaluate.network import Network, load_params
 from mixri_jax.evaluate.onboarding import add_descriptors
 from mixri_jax.evaluate.setup import needs_network, output_split  # noqa: F401  (the API)
 from mixri_jax.evaluate.writing import format_scores  # noqa: F401  (the API)
+from mixri_jax.run_store import RunStore
 
 
 class BopEvaluator:
@@ -206,7 +207,7 @@ def training_evaluation(config: ml_collections.ConfigDict, workdir: str):
   dataset = os.path.basename(os.path.normpath(e.dataset_dir)).replace('_', '')
 
   def on_validation(params, step: int) -> dict:
-    output = os.path.join(str(workdir), 'evals', str(step), f'mixri_{dataset}-{e.split}.csv')
+    output = str(RunStore(workdir).evals(step) / f'mixri_{dataset}-{e.split}.csv')
     _, scores = evaluator.run(params, output)
     record = {f'bop_{key}': scores[key] for key in ('AR', 'AR_VSD', 'AR_MSSD', 'AR_MSPD') if scores[key] is not None}
     record.update({'bop_num_failed': scores['num_failed'], 'bop_seconds_per_image': scores['seconds_per_image']})

@@ -9,7 +9,7 @@ run continue bit for bit where the saved one stood, and a checkpoint whose bytes
 when it is read, even where the file sizes and orbax's own metadata are intact. The format, its checksums and
 the newest-readable fallback are checkpoint_format's, which the evaluation reads too.
 
-WORKDIR may be any path etils.epath reads (a local folder or gs://...).
+WORKDIR may be any path etils.epath reads (a local folder or gs://...); its layout is run_store's.
 """
 import contextlib
 from typing import NamedTuple
@@ -24,8 +24,8 @@ from jax.experimental import multihost_utils
 
 from mixri_jax import checkpoint_format
 from mixri_jax.checkpoint_format import CorruptCheckpoint
-from mixri_jax.files import is_local
 from mixri_jax.datasets.input.loader import IteratorState
+from mixri_jax.run_store import UNREADABLE, RunStore
 from mixri_jax.train.state import TrainState
 from mixri_jax.user_errors import UserError
 
@@ -70,21 +70,15 @@ def wait(manager: ocp.CheckpointManager) -> None:
     manager.wait_until_finished()
 
 
-def workdir_path(workdir) -> epath.Path:
-  """WORKDIR as an epath.Path: a local folder made absolute (orbax needs that), a URL as it is."""
-  path = epath.Path(workdir)
-  return path.resolve() if is_local(str(workdir)) else path
-
-
-def make_manager(workdir, keep: int) -> ocp.CheckpointManager:
-  """The run's CheckpointManager, keeping the `keep` newest checkpoints.
+def make_manager(store: RunStore, keep: int) -> ocp.CheckpointManager:
+  """The CheckpointManager of the run `store` (WORKDIR/checkpoints), keeping the `keep` newest checkpoints.
 
   Saves are asynchronous (the arrays are copied to host memory, then written while training goes on) and
   atomic: orbax writes into a temporary directory and renames it when complete, so a run killed mid-save leaves
   only a temporary directory, which the next manager removes.
   """
   options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, cleanup_tmp_directories=True)
-  return ocp.CheckpointManager(workdir_path(workdir) / 'checkpoints', options=options,
+  return ocp.CheckpointManager(store.checkpoints, options=options,
                                item_names=checkpoint_format.ITEMS)
 
 
@@ -150,11 +144,11 @@ def _restore(manager: ocp.CheckpointManager, step: int, abstract_state: TrainSta
 
 
 def _set_aside(manager: ocp.CheckpointManager, steps: list[int]) -> None:
-  """Moves unreadable or corrupt checkpoints to checkpoints_unreadable/ (kept for inspection, out of the
+  """Moves unreadable or corrupt checkpoints to WORKDIR/checkpoints_unreadable/ (kept for inspection, out of the
   manager's way: the resumed run will save those step numbers again)."""
   if jax.process_index() == 0:
     directory = epath.Path(manager.directory)
-    aside = directory.parent / (directory.name + '_unreadable')
+    aside = directory.parent / UNREADABLE
     aside.mkdir(parents=True, exist_ok=True)
     for step in steps:
       target = aside / str(step)
@@ -189,8 +183,8 @@ def restore_latest(manager: ocp.CheckpointManager, abstract_state: TrainState,
   step, restored, bad = _newest_verified(manager, abstract_state, iterator)
   if step is not None:
     if bad:
-      logging.warning('resuming from checkpoint %d; checkpoints %s that cannot be restored moved to %s_unreadable',
-                      step, [s for s, _ in bad], manager.directory)
+      logging.warning('resuming from checkpoint %d; checkpoints %s that cannot be restored moved to %s',
+                      step, [s for s, _ in bad], epath.Path(manager.directory).parent / UNREADABLE)
       _set_aside(manager, [s for s, _ in bad])
     return restored
   if bad:

@@ -8,19 +8,19 @@ import jax
 import ml_collections
 import numpy as np
 from absl import logging
-from etils import epath
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from mixri_jax import schema
-from mixri_jax.config import check_values, differences, upgrade_recorded
+from mixri_jax.config import check_values, differences
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.state import TrainState
+from mixri_jax.run_store import RunStore
+from mixri_jax.train.step import Recipe, jit_eval_step, recipe
 from mixri_jax.train.workdir_lock import WorkdirLock, WorkdirLocked
 from mixri_jax.user_errors import UserError
-from mixri_jax.train.step import Recipe, jit_eval_step, recipe
 
 
 class NonFiniteError(UserError, FloatingPointError):
@@ -83,16 +83,15 @@ class ConfigMismatch(ValueError):
   """A resumed run's config differs from its workdir's config.json in a field that must not change."""
 
 
-def check_resume_config(config: ml_collections.ConfigDict, workdir) -> None:
-  """Raises ConfigMismatch, naming the fields, if WORKDIR has checkpoints and its config.json differs from
+def check_resume_config(config: ml_collections.ConfigDict, store: RunStore) -> None:
+  """Raises ConfigMismatch, naming the fields, if the run has checkpoints and its config.json differs from
   `config` in a field a resumed run may not change (schema.may_change_on_resume: the fields of the role
   RESUMABLE); logs the fields that differ and may. Writes nothing."""
-  workdir = epath.Path(workdir)
-  saved_path, directory = workdir / 'config.json', workdir / 'checkpoints'
-  if not (saved_path.exists() and directory.exists() and any(p.name.isdigit() for p in directory.iterdir())):
+  saved_path, directory = store.config_path, store.checkpoints
+  if not (saved_path.exists() and store.saved_steps()):
     return
   try:
-    saved = upgrade_recorded(json.loads(saved_path.read_text()))  # a run recorded before a field's rename
+    saved = store.read_config()  # a run recorded before a field's rename is read under the names now
   except ValueError as error:
     raise ConfigMismatch(f'{saved_path}: unreadable ({error}); the checkpoints beside it cannot be matched '
                          'to a config') from None
@@ -136,28 +135,26 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_
   mesh = distributed.data_mesh()
   distributed.check_batch_size(config.batch_size, mesh)
   is_main = jax.process_index() == 0
-  workdir = checkpoints.workdir_path(workdir)
-  lock, refused = WorkdirLock(workdir), None
+  store = RunStore(workdir)
+  lock, refused = WorkdirLock(store), None
   if is_main:
     try:
       lock.acquire()
     except WorkdirLocked as error:
       refused = error
   if not _agree(refused is None):  # every process stops if process 0 could not lock
-    raise refused or WorkdirLocked(f'{workdir}: process 0 could not take the lock (its log says who holds it)')
+    raise refused or WorkdirLocked(f'{store}: process 0 could not take the lock (its log says who holds it)')
   try:
-    check_resume_config(config, workdir)
+    check_resume_config(config, store)
     parts = recipe(config)
     init = jax.jit(parts.init, out_shardings=distributed.replicated(mesh))
     abstract = _abstract_state(mesh, init, config.seed)
-    manager = checkpoints.make_manager(workdir, config.keep_checkpoints)
+    manager = checkpoints.make_manager(store, config.keep_checkpoints)
     try:
       state, next_batch, iterator = _start(config, manager, init, abstract, init_params)
-      if is_main:  # only once the config is known to fit the checkpoints; whole or not at all (any epath)
-        temporary = workdir / 'config.json.tmp'
-        temporary.write_text(config.to_json_best_effort(indent=2))
-        temporary.replace(workdir / 'config.json')
-      return _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts,
+      if is_main:  # only once the config is known to fit the checkpoints
+        store.write_config(config)
+      return _train(config, store, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts,
                     is_main, on_validation)
     finally:
       checkpoints.wait(manager)
@@ -208,7 +205,7 @@ def _validation(config, eval_step, params, val_loader, mesh, step, on_validation
   return scores
 
 
-def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts: Recipe,
+def _train(config, store: RunStore, dataset_dir, mesh, manager, abstract, state, next_batch, iterator, parts: Recipe,
            is_main, on_validation=None):
   """The loop proper, from `state` (whose step is `next_batch`) and the data iterator state saved with it, to
   `config.total_steps`."""
@@ -216,7 +213,7 @@ def _train(config, workdir, dataset_dir, mesh, manager, abstract, state, next_ba
   stop = min(config.stop_at_step, total) if config.stop_at_step > 0 else total
   if start_step >= stop:
     return state
-  writer = MetricsWriter(workdir, start_step, enabled=is_main, tensorboard=config.tensorboard)
+  writer = MetricsWriter(store, start_step, enabled=is_main, tensorboard=config.tensorboard)
   train_loader, val_loader = _loaders(config, dataset_dir)
   eval_step = jit_eval_step(mesh, parts.loss_fn)
   with contextlib.closing(train_loader.iterate(next_batch, iterator)) as batches, contextlib.closing(writer):

@@ -6,29 +6,16 @@ With `tensorboard` set (config.tensorboard) the same scalars also go to TensorBo
 WORKDIR is any path etils.epath reads. On a local disk records are appended and flushed one by one; an object
 store has no append, so there the file is rewritten whole (it holds one line per logged step) at each record.
 A crash can leave the appended file with its last line cut or NUL bytes at its end: reading drops those lines
-with a warning (files.read_json_lines), and a resumed run rewrites the file without them.
+with a warning (RunStore.read_metrics), and a resumed run rewrites the file without them.
 """
 import json
 import math
 import os
 
 import numpy as np
-from etils import epath
 
-from mixri_jax.files import is_local, read_json_lines
-
-
-def _path(workdir) -> epath.Path:
-  return epath.Path(workdir) / 'metrics.jsonl'
-
-
-def read_metrics(workdir) -> list[dict]:
-  """Every record of WORKDIR/metrics.jsonl, in order ([] when there is none); a tail a crash left cut is dropped
-  with a warning."""
-  path = _path(workdir)
-  if not path.exists():
-    return []
-  return read_json_lines(str(path), torn_tail=True)
+from mixri_jax.files import is_local
+from mixri_jax.run_store import RunStore
 
 
 def _plain(value):
@@ -45,7 +32,7 @@ def _event_writer(workdir, resume_step: int):
   except ImportError:
     raise ImportError('config.tensorboard=True needs tensorboardX: pip install tensorboardX==2.6.5') from None
   # The suffix keeps two writers of one second (a quick resume) from sharing, and truncating, one file.
-  return tensorboardX.SummaryWriter(str(workdir), purge_step=resume_step + 1 if resume_step > 0 else None,
+  return tensorboardX.SummaryWriter(str(workdir.root), purge_step=resume_step + 1 if resume_step > 0 else None,
                                     filename_suffix=f'.{os.getpid()}.from{resume_step}')
 
 
@@ -56,20 +43,18 @@ class MetricsWriter:
   last checkpoint and will be written again), so the file reads as one uninterrupted run.
   """
 
-  def __init__(self, workdir, resume_step: int, enabled: bool = True, tensorboard: bool = False):
-    self.path = _path(workdir)
-    self._events = _event_writer(workdir, resume_step) if enabled and tensorboard else None
+  def __init__(self, store: RunStore, resume_step: int, enabled: bool = True, tensorboard: bool = False):
+    self.store, self.path = store, store.metrics_path
+    self._events = _event_writer(store, resume_step) if enabled and tensorboard else None
     self.enabled = enabled
-    self._append = is_local(str(workdir))
+    self._append = is_local(str(store.root))
     self._lines = []
     if enabled:
-      self._lines = [json.dumps(r) + '\n' for r in read_metrics(workdir) if r['step'] <= resume_step]
+      self._lines = [json.dumps(r) + '\n' for r in store.read_metrics() if r['step'] <= resume_step]
       self._rewrite()
 
   def _rewrite(self) -> None:
-    temporary = self.path.parent / (self.path.name + '.tmp')
-    temporary.write_text(''.join(self._lines))
-    temporary.replace(self.path)
+    self.store.write_text(self.path, ''.join(self._lines))
 
   def close(self) -> None:
     """Writes out and closes the TensorBoard events (metrics.jsonl is complete after every write)."""

@@ -21,7 +21,6 @@ that test.refiner takes.
 """
 import functools
 import json
-import os
 import time
 
 import jax
@@ -38,6 +37,7 @@ from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine import views
 from mixri_jax.refine.network import Refiner, init_variables
 from mixri_jax.refine.update import rotation_from_6d, update_poses
+from mixri_jax.run_store import RunStore
 from mixri_jax.train import checkpoints
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.state import TrainState
@@ -251,18 +251,18 @@ def train(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, pro
   """Trains to refiner_train.steps on the MegaPose-GSO folder `dataset_dir`, resuming from the workdir's newest
   verified checkpoint; exports WORKDIR/refiner.msgpack at the end. Returns the final state."""
   c = config.refiner_train
-  os.makedirs(workdir, exist_ok=True)
-  with WorkdirLock(checkpoints.workdir_path(workdir)):
+  store = RunStore(workdir)
+  with WorkdirLock(store):
     optimizer, grad_fn = make_optimizer(config), make_grad_fn(config)
     update = make_update(optimizer)
     state = initial_state(config, optimizer)
-    manager = checkpoints.make_manager(workdir, c.keep_checkpoints)
+    manager = checkpoints.make_manager(store, c.keep_checkpoints)
     restored = checkpoints.restore_latest(manager, state)
     if restored is not None:
       state = restored[0]
       logging.info('resuming from step %d', int(state.step))
     samples = Samples(dataset_dir, config, progress)
-    metrics = MetricsWriter(workdir, int(state.step))
+    metrics = MetricsWriter(store, int(state.step))
     bar = tqdm(total=c.steps, initial=int(state.step), desc='refiner', unit='step', disable=not progress)
     while int(state.step) < c.steps:
       began = time.perf_counter()
@@ -276,7 +276,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, pro
         checkpoints.save(manager, state)
     checkpoints.wait(manager)
     metrics.close()
-    export(state, config, os.path.join(workdir, 'refiner.msgpack'))
+    export(state, config, str(store.refiner_params))
   return state
 
 
@@ -301,7 +301,7 @@ def fixed_batch_losses(config, dataset_dir: str, steps: int, progress: bool = Tr
 
 def export_newest(config, workdir: str, path: str) -> dict:
   """Writes the newest verified checkpoint of `workdir` as the refiner params file `path`."""
-  manager = checkpoints.make_manager(workdir, config.refiner_train.keep_checkpoints)
+  manager = checkpoints.make_manager(RunStore(workdir), config.refiner_train.keep_checkpoints)
   restored = checkpoints.restore_latest(manager, initial_state(config, make_optimizer(config)))
   if restored is None:
     raise ValueError(f'{workdir}: no checkpoint to export')

@@ -16,9 +16,9 @@ from absl import logging
 from etils import epath
 
 from mixri_jax.files import is_local
+from mixri_jax.run_store import RunStore
 from mixri_jax.user_errors import UserError
 
-LOCK_NAME = 'lock'
 TORN_AFTER_S = 30  # a live run writes its lock within a moment of creating it
 
 
@@ -56,11 +56,10 @@ class WorkdirLock:
   """acquire() takes WORKDIR/lock or raises WorkdirLocked naming its holder; release() removes it if it is
   still this process's. Also a context manager."""
 
-  def __init__(self, workdir):
-    self.workdir = epath.Path(workdir)
-    self.path = self.workdir / LOCK_NAME
+  def __init__(self, store: RunStore):
+    self.workdir, self.path = store.root, store.lock_path
     self.holder = {'pid': os.getpid(), 'host': socket.gethostname(), 'since': time.strftime('%Y-%m-%d %H:%M:%S')}
-    self._local = is_local(str(workdir))
+    self._local = is_local(str(store.root))
 
   def _create(self) -> bool:
     """Writes the lock file unless one exists (atomically so on a local file system); returns whether it did."""
@@ -99,7 +98,7 @@ class WorkdirLock:
       else:
         logging.warning('%s: taking over a lock file that cannot be read %d s after it was made (a crash while '
                         'it was written)', self.path, age)
-      stale = self.path.parent / f'{LOCK_NAME}.stale.{os.getpid()}'
+      stale = self.path.parent / f'{self.path.name}.stale.{os.getpid()}'
       try:
         self.path.rename(stale)
         stale.unlink()
