@@ -65,6 +65,16 @@ def exists(path) -> bool:
   return epath.Path(path).exists()
 
 
+def forget_listings(path) -> None:
+  """For a path with a scheme: forgets the listings of the folder `path` and of the folders above it that this
+  process's fsspec file system keeps (etils.epath's gs://), so that the next listing asks the store: another
+  process (a training run) may have written there since. Nothing for a local path."""
+  if is_local(path):
+    return
+  from etils.epath import backend  # pylint: disable=import-outside-toplevel  (epath's own fsspec instance)
+  backend.fsspec_backend.fs(os.fspath(path)).invalidate_cache(os.fspath(path))
+
+
 def copy_out(local_path, path):
   """Copies the finished local file to `path` (a local path: an atomic rename-in; else through etils.epath, in
   one upload that the object store makes visible whole)."""

@@ -18,7 +18,7 @@ and `mixri_jax.pretrained` (a params file and its provenance).
 from etils import epath
 
 from mixri_jax.config import upgrade_recorded
-from mixri_jax.files import FormatError, is_local, load_json, read_json_lines
+from mixri_jax.files import FormatError, forget_listings, is_local, load_json, read_json_lines
 
 CHECKPOINTS = 'checkpoints'
 UNREADABLE = CHECKPOINTS + '_unreadable'
@@ -53,8 +53,11 @@ class RunStore:
     return None
 
   def saved_steps(self) -> list[int]:
-    """The steps of the checkpoint folders in WORKDIR/checkpoints, in order ([] where there are none yet). Orbax
-    names a checkpoint by its step once it is complete (a save in progress has a temporary name)."""
+    """The steps of the checkpoint folders in WORKDIR/checkpoints, in order ([] where there are none yet), as
+    they are now: a remote folder is listed anew (files.forget_listings), not from what this process saw of it
+    before (a training run beside an evaluation adds checkpoints). Orbax names a checkpoint by its step once it
+    is complete (a save in progress has a temporary name)."""
+    forget_listings(str(self.checkpoints))
     if not self.checkpoints.is_dir():
       return []
     return sorted(int(p.name) for p in self.checkpoints.iterdir() if p.name.isdigit())

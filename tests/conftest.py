@@ -67,9 +67,9 @@ def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined
 
 # The test files that take longest, first: pytest-xdist hands files to its workers in collection order, so the
 # long ones start at once and the short ones fill in around them (tests/test_train_resume.py waits for the
-# reference run tests/test_train_runs.py makes, so it comes a little later).
-LONGEST_FIRST = ('test_train_runs.py', 'test_demo.py', 'test_model.py', 'test_train_resume.py', 'test_kernels.py',
-                 'test_aot.py', 'test_train_learns.py')
+# reference run tests/test_train_runs.py makes, so it comes a little later, as does tests/test_train_gcs.py).
+LONGEST_FIRST = ('test_train_runs.py', 'test_demo.py', 'test_model.py', 'test_train_resume.py', 'test_train_gcs.py',
+                 'test_kernels.py', 'test_aot.py', 'test_train_learns.py')
 
 
 def pytest_collection_modifyitems(items):

@@ -77,7 +77,7 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   """
   store = RunStore(workdir)
   directory = os.fspath(store.checkpoints)
-  has_checkpoints = store.checkpoints.is_dir()
+  has_checkpoints = bool(store.saved_steps())  # listed as it is now: the training may have saved more
   recorded = store.read_config() if has_checkpoints else None
   if recorded is not None:
     check_trained_config(recorded, config, str(store.config_path))
