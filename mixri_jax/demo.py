@@ -28,8 +28,7 @@ from mixri_jax import checkpoint_format, predict, pretrained, schema
 from mixri_jax.config import check_values
 from mixri_jax.datasets.preparation import embedded
 from mixri_jax.evaluate.network import load_params
-from mixri_jax.evaluate import tables
-from mixri_jax.evaluate.run import BopEvaluator, needs_network
+from mixri_jax.evaluate import sweep, tables
 from mixri_jax.train.loop import train_and_validate
 
 DEFAULT_MINUTES = 20.0  # config.train_minutes of the demo where --config.train_minutes does not set it
@@ -66,8 +65,8 @@ def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str
                      progress: bool = True, refiner: str = '') -> list:
   """[(row label, scores)] of METHODS on the BOP set with `params` (and MixRI refined by the refiner params
   file `refiner`, where given); CSVs in `out`, MixRI's pictures in out/vis-mixri. The evaluators share their
-  checked inputs and compiled network."""
-  shared, rows = {}, []
+  checked inputs and compiled network (sweep.evaluate_settings)."""
+  settings = []
   methods = METHODS + ((refiner_row(refiner, config.test.refiner_iterations),) if refiner else ())
   for label, name, overrides in methods:
     run_config = config.copy_and_resolve_references()
@@ -77,12 +76,10 @@ def evaluate_methods(config: ml_collections.ConfigDict, params, dataset_dir: str
       label = {'mixri': 'MixRI+', 'retrieval': 'retrieval among the bank'}.get(name, label)
       if name == 'retrieval':
         run_config.test.retrieval_among = 'bank'
-    evaluator = BopEvaluator(run_config, dataset_dir, detections, progress=progress, shared=shared)
-    vis_dir = os.path.join(out, f'vis-{name}') if name == 'mixri' else None
-    output = os.path.join(out, f'{name}_synth-test.csv')
-    _, scores = evaluator.run(params if needs_network(run_config) else None, output, vis_dir=vis_dir)
-    rows.append((label, scores))
-  return rows
+    settings.append(sweep.Setting(label, run_config, os.path.join(out, f'{name}_synth-test.csv'), params,
+                                  vis_dir=os.path.join(out, f'vis-{name}') if name == 'mixri' else None))
+  return [(done.setting.name, done.scores) for done in sweep.evaluate_settings(settings, dataset_dir, detections,
+                                                                              progress=progress, keep_going=False)]
 
 
 COLUMNS = (('AR', 'AR', 3), ('VSD', 'AR_VSD', 3), ('MSSD', 'AR_MSSD', 3), ('MSPD', 'AR_MSPD', 3),

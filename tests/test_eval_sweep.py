@@ -127,3 +127,25 @@ def test_the_summary_is_written_after_every_setting(dataset, tmp_path, monkeypat
   with open(sweep_lib.summary_path(output)) as f:
     rows = list(csv.DictReader(f))
   assert [row['setting'] for row in rows] == ['test.method=oracle'] and rows[0]['AR']
+
+
+def test_the_harness_reports_a_failed_setting_and_goes_on_or_stops_at_it(dataset, tmp_path, monkeypatch):
+  """evaluate_settings, which sweeps, the demo and the accuracy scripts run: a setting that fails as a whole is
+  its result's error and the next runs (keep_going), or the error itself (keep_going=False: the demo)."""
+  config = load_config('configs/tiny.py', {**RANDOM, 'test.method': 'oracle'})
+  real_run = sweep_lib.BopEvaluator.run
+
+  def run(self, params, path, **kwargs):
+    if 'broken' in path:
+      raise ValueError(f'{path}: nothing could be evaluated')
+    return real_run(self, params, path, **kwargs)
+  monkeypatch.setattr(sweep_lib.BopEvaluator, 'run', run)
+  settings = [sweep_lib.Setting(name, config, str(tmp_path / name / 'oracle_synth-test.csv'))
+              for name in ('broken', 'fine')]
+  done = list(sweep_lib.evaluate_settings(settings, dataset, 'gt', progress=False))
+  assert [d.setting.name for d in done] == ['broken', 'fine']
+  assert 'nothing could be evaluated' in done[0].error and done[0].scores is None
+  assert done[1].error is None and done[1].scores['AR'] > 0.5 and len(done[1].estimates) > 0
+  assert sweep_lib.summary_row(done[0])['error'] == done[0].error and sweep_lib.summary_row(done[1])['AR'] > 0.5
+  with pytest.raises(ValueError, match='nothing could be evaluated'):
+    list(sweep_lib.evaluate_settings(settings, dataset, 'gt', progress=False, keep_going=False))

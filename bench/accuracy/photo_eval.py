@@ -52,6 +52,7 @@ from mixri_jax.evaluate import descriptors, methods, oracle  # noqa: E402
 from mixri_jax.evaluate.detections import detection_mask  # noqa: E402
 from mixri_jax.evaluate.network import load_params  # noqa: E402
 from mixri_jax.evaluate.run import BopEvaluator  # noqa: E402
+from mixri_jax.evaluate.sweep import Setting, evaluate_settings  # noqa: E402
 from mixri_jax.config import check_values  # noqa: E402
 from mixri_jax.files import write_json  # noqa: E402
 from mixri_jax.geometry import camera  # noqa: E402
@@ -215,13 +216,16 @@ def main(argv):
   shared, everything = {}, {}
   for dataset_dir in _DATASET_DIRS.value:
     name = _name(dataset_dir)
-    lines, runs = [], {}
+    lines, runs, settings = [], {}, []
     for method in _METHODS.value:
       run_config = config.copy_and_resolve_references()
       run_config.test.method = method
-      evaluator = BopEvaluator(run_config, dataset_dir, _DETECTIONS.value, progress=False, shared=shared)
-      output = os.path.join(_OUT.value, name, method, f'mixri_{name}-test.csv')
-      estimates, scores = evaluator.run(params, output)
+      settings.append(Setting(method, run_config, os.path.join(_OUT.value, name, method, f'mixri_{name}-test.csv'),
+                              params))
+    for done in evaluate_settings(settings, dataset_dir, _DETECTIONS.value, progress=False, shared=shared,
+                                  keep_going=False):
+      method, evaluator, estimates, scores, run_config = (done.setting.name, done.evaluator, done.estimates,
+                                                          done.scores, done.setting.config)
       runs[method] = (evaluator, estimates, run_config)
       lines.append(score_line(method, scores))
       print(f'{name} {method}: ' + ' '.join(f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'

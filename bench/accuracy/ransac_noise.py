@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from mixri_jax.evaluate.network import Network, load_params  # noqa: E402
 from mixri_jax.evaluate.run import BopEvaluator  # noqa: E402
+from mixri_jax.evaluate.sweep import Setting, evaluate_settings  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file('config', None, 'Evaluation config (configs/NAME.py[:arg]).')
 _PARAMS = flags.DEFINE_string('params', None, 'Params file exported by mixri_jax.pretrained.')
@@ -54,15 +55,17 @@ class _Jittered:
 
 def compare_cache(config, params) -> None:
   """Both paths of the network on the same detections: how far their matches and poses lie apart."""
-  runs = []
+  settings = []
   for cache in (False, True):
     run_config = config.copy_and_resolve_references()
     run_config.test.cache_reference_features = cache
-    evaluator = BopEvaluator(run_config, _DATASET_DIR.value, _DETECTIONS.value, progress=False)
-    output = os.path.join(_OUT.value, f'cache={cache}', 'mixri_set-test.csv')
-    estimates, scores = evaluator.run(output=output, network=Network(run_config, params))
-    runs.append([estimate for _, estimate in estimates])
-    print(f'cache_reference_features={cache}: AR {100 * scores["AR"]:.1f}', flush=True)
+    settings.append(Setting(f'cache_reference_features={cache}', run_config,
+                            os.path.join(_OUT.value, f'cache={cache}', 'mixri_set-test.csv'),
+                            network=Network(run_config, params)))
+  runs = []
+  for done in evaluate_settings(settings, _DATASET_DIR.value, _DETECTIONS.value, progress=False, keep_going=False):
+    runs.append([estimate for _, estimate in done.estimates])
+    print(f'{done.setting.name}: AR {100 * done.scores["AR"]:.1f}', flush=True)
   moved = np.concatenate([np.abs(a.uv - b.uv).max(-1) for a, b in zip(*runs) if a.uv is not None])
   print(f'matches: {len(moved)}; moved by more than 0.01 px: {(moved > 0.01).sum()} (the most: {moved.max():.3g} '
         f'px); the others at most {moved[moved <= 0.01].max():.2g} px')

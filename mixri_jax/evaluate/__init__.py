@@ -15,6 +15,7 @@ their correspondences are mixri_jax.references'):
   grouping.py    images in groups sharing padded batches; the method table; submit one group, solve the last
   writing.py     each group's estimates recorded; the BOP19 CSV and its errors file written, then scored
   run.py         BopEvaluator and evaluate(): one evaluation from those parts; the trainer's BOP evaluation
-  sweep.py       several config settings in one process, one summary table
+  sweep.py       the one harness for several evaluations in one process (sweeps, the demo, the accuracy
+                 scripts); a sweep's summary table
   estimator.py   PoseEstimator: the same onboarding and pipeline on one's own meshes and images (mixri_jax.predict)
 """

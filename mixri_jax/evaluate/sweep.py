@@ -1,15 +1,19 @@
-"""Sweeps: one process evaluates a list of config overrides (`eval.py ... --sweep 'test.num_refs=4,8,12,24'`),
-or of checkpoints (`--sweep 'step=800,1600,2400'`: the learning curve), sharing what the settings share: each
-checkpoint's params (read once per model section), the checked detections
-and cameras, the banks, and the compiled network of each model and batch-size set. Each setting writes its own
-CSV (and its .errors.jsonl), in a folder named after it beside the output; a summary table lists them all,
-with the overall error summary (evaluate/error_report.py) of each.
+"""Several evaluations in one process: the one harness (`evaluate_settings` over `Setting`s) that sweeps, the
+demo's table of methods and the accuracy scripts run, sharing what the settings share: the checked detections
+and cameras, the banks, and the compiled network of each model and batch-size set (BopEvaluator's `shared`).
+
+Sweeps: a list of config overrides (`eval.py ... --sweep 'test.num_refs=4,8,12,24'`) or of checkpoints
+(`--sweep 'step=800,1600,2400'`: the learning curve), each checkpoint's params read once per model section.
+Each setting writes its own CSV (and its .errors.jsonl), in a folder named after it beside the output; a
+summary table lists them all, with the overall error summary (evaluate/error_report.py) of each.
 """
 import csv
+import dataclasses
 import io
 import itertools
 import os
 import time
+from typing import Any, Iterator
 
 import ml_collections
 from absl import logging
@@ -97,6 +101,65 @@ def summary_path(output: str) -> str:
   return os.path.splitext(output)[0] + '.sweep.csv'
 
 
+@dataclasses.dataclass(frozen=True)
+class Setting:
+  """One evaluation of several: its name (a summary's row), config, CSV `output` (METHOD_DATASET-SPLIT.csv),
+  the network's `params` (used where the config's method needs a network) or an already built `network`, the
+  folder of its pictures (None: none) and the checkpoint step the params are of (for the summary)."""
+  name: str
+  config: Any
+  output: str
+  params: Any = None
+  network: Any = None
+  vis_dir: str | None = None
+  step: int | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluated:
+  """A setting's evaluation: its BopEvaluator, [(detection, Estimate)] and scores (BopEvaluator.run), and its
+  wall time; or, for a setting that could not be evaluated, the first line of its error."""
+  setting: Setting
+  evaluator: Any = None
+  estimates: list | None = None
+  scores: dict | None = None
+  seconds: float = 0.0
+  error: str | None = None
+
+
+def evaluate_settings(settings: list[Setting], dataset_dir: str, detections: str, split: str = 'test',
+                      strict: bool = False, progress: bool = True, shared: dict | None = None,
+                      keep_going: bool = True) -> Iterator[Evaluated]:
+  """Evaluates `settings` in order, one BopEvaluator each over the same inputs, all sharing `shared` (the
+  evaluators' shared dict: checked inputs, banks, compiled networks); yields each one's Evaluated as it ends.
+  A setting that fails as a whole (a ValueError: nothing could be evaluated, or `strict`) is, with
+  `keep_going`, logged and yielded with its error, and the next one runs; without, the error is raised."""
+  shared = {} if shared is None else shared
+  for setting in settings:
+    start = time.perf_counter()
+    try:
+      evaluator = BopEvaluator(setting.config, dataset_dir, detections, split, progress, shared=shared)
+      estimates, scores = evaluator.run(setting.params if needs_network(setting.config) else None, setting.output,
+                                        vis_dir=setting.vis_dir, strict=strict, network=setting.network)
+    except ValueError as e:
+      if not keep_going:
+        raise
+      logging.warning('%s: %s', setting.name, e)
+      yield Evaluated(setting, seconds=time.perf_counter() - start, error=str(e).splitlines()[0])
+      continue
+    yield Evaluated(setting, evaluator, estimates, scores, time.perf_counter() - start)
+
+
+def summary_row(done: Evaluated) -> dict:
+  """A sweep summary's row of one evaluation: {setting, SUMMARY_FIELDS..., checkpoint_step} or its error."""
+  row = {'setting': done.setting.name, 'csv': done.setting.output, 'seconds': done.seconds}
+  if done.error is not None:
+    return {**row, 'error': done.error}
+  row.update({field: done.scores.get(field) for field in SUMMARY_FIELDS if field in done.scores})
+  row.update({field: done.scores['errors']['overall'][field] for field in ERROR_FIELDS})
+  return {**row, 'checkpoint_step': done.setting.step}
+
+
 def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, detections: str, output: str,
           settings: list[dict], split: str = 'test', strict: bool = False, checkpoint: int | None = None,
           progress: bool = True, shared: dict | None = None) -> list[dict]:
@@ -128,28 +191,15 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
         except (FileNotFoundError, ValueError) as e:
           kind = FileNotFoundError if isinstance(e, FileNotFoundError) else ValueError
           raise kind(f'--sweep {setting_name(overrides)}: {e}') from None
-  rows = []
-  shared = {} if shared is None else shared
+  jobs = []
   for overrides, setting_config in zip(settings, configs):
-    name, path = setting_name(overrides), setting_output(output, overrides)
-    start = time.perf_counter()
-    params, step = None, None
-    if needs_network(setting_config):
-      params, step = params_of[(setting_config.model.to_json(), overrides.get(STEP, checkpoint))]
-    row = {'setting': name, 'csv': path}
-    try:
-      evaluator = BopEvaluator(setting_config, dataset_dir, detections, split, progress, shared=shared)
-      _, scores = evaluator.run(params, path, strict=strict)
-    except ValueError as e:
-      logging.warning('--sweep %s: %s', name, e)
-      row['error'] = str(e).splitlines()[0]
-    else:
-      row.update({field: scores.get(field) for field in SUMMARY_FIELDS if field in scores})
-      row.update({field: scores['errors']['overall'][field] for field in ERROR_FIELDS})
-      row['checkpoint_step'] = step
-    row['seconds'] = time.perf_counter() - start
-    rows.append(row)
-    logging.info('--sweep %s: AR %s (%.1f s)', name, row.get('AR'), row['seconds'])
+    params, step = params_of.get((setting_config.model.to_json(), overrides.get(STEP, checkpoint)), (None, None))
+    jobs.append(Setting(setting_name(overrides), setting_config, setting_output(output, overrides), params,
+                        step=step if needs_network(setting_config) else None))
+  rows = []
+  for done in evaluate_settings(jobs, dataset_dir, detections, split, strict, progress, shared):
+    rows.append(summary_row(done))
+    logging.info('--sweep %s: AR %s (%.1f s)', done.setting.name, rows[-1].get('AR'), done.seconds)
     write_summary(summary_path(output), rows)  # after every setting: a sweep cut short keeps what it finished
   if not any('AR' in row for row in rows):
     raise ValueError(f'{summary_path(output)}: no setting could be evaluated (the first: {rows[0].get("error")})')
