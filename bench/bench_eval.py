@@ -35,7 +35,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402  (after the path set-up, so the repository's package is found without installing)
 import numpy as np  # noqa: E402
 
-from mixri_jax import correspond, references  # noqa: E402
+from mixri_jax import correspond  # noqa: E402
+from mixri_jax.datasets import references  # noqa: E402
 from mixri_jax.datasets.engine import synthetic  # noqa: E402
 from mixri_jax.evaluate import oracle  # noqa: E402
 from mixri_jax.evaluate.network import init_params  # noqa: E402

@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 from mixri_jax.correspond import reference_correspondences  # noqa: E402
 from mixri_jax.geometry.icosphere import icosphere  # noqa: E402
 from mixri_jax.geometry.rotations import make_pose, random_rotation  # noqa: E402
-from mixri_jax.references import render_bank, render_views, select_views, view_cameras  # noqa: E402
+from mixri_jax.datasets.references import render_bank, render_views, select_views, view_cameras  # noqa: E402
 from mixri_jax.render import Light, render_scene  # noqa: E402
 from timing import bumpy_object  # noqa: E402
 

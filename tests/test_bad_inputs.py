@@ -64,7 +64,7 @@ from mixri_jax.datasets.formats import shards
 from mixri_jax.datasets.preparation import prepare
 from mixri_jax.datasets.input import loader
 from mixri_jax.datasets.formats.records import FormatError
-from mixri_jax.references import bank_cache, cache as banks
+from mixri_jax.datasets.references import bank_cache, cache as banks
 from mixri_jax.mesh import load_mesh
 from mixri_jax.train import checkpoints, loop
 from mixri_jax.train.metrics import MetricsWriter

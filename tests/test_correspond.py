@@ -7,7 +7,7 @@ from PIL import Image
 from mixri_jax import correspond
 from mixri_jax.geometry import camera, rotations
 from mixri_jax.mesh import Mesh
-from mixri_jax.references import render_views
+from mixri_jax.datasets.references import render_views
 from mixri_jax.render import Light, render_scene
 from mixri_jax.render.raycast import cast_reference
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from array_record.python import array_record_module
 
-from mixri_jax import references
+from mixri_jax.datasets import references
 from mixri_jax.config import load_config
 from mixri_jax.datasets.engine import objects, scenes, synthetic, textures
 from mixri_jax.datasets.formats import shards

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mixri_jax import references
+from mixri_jax.datasets import references
 from mixri_jax.config import load_config
 from mixri_jax.datasets.formats import bop
 from mixri_jax.evaluate import batching, detections, methods

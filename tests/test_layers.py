@@ -18,21 +18,21 @@ BOTTOM = {
 }
 # The middle layer: data, the BOP scorer, training and evaluation. Each imports any bottom unit and only the
 # middle units named here. Training and evaluation are siblings: neither imports the other.
-# `datasets` is four packages (docs/DESIGN.md): file formats <- the synthetic engine <- preparation into shards,
-# and the training input over the formats alone (it reads prepared data, never the renderer); `datasets` itself
-# is their package and imports none of them.
+# `datasets` is five packages (docs/DESIGN.md): file formats <- the synthetic engine and the reference banks <-
+# preparation into shards, and the training input over the formats alone (it reads prepared data, never the
+# renderer); `datasets` itself is their package and imports none of them.
 MIDDLE = {
     'datasets': (),
     'datasets.formats': (),
     'datasets.engine': ('datasets.formats',),
-    'datasets.preparation': ('datasets.engine', 'references'),
+    'datasets.references': ('datasets.formats',),
+    'datasets.preparation': ('datasets.engine', 'datasets.references'),
     'datasets.input': ('datasets.formats',),
-    'references': ('datasets.formats',),
     'bop': ('datasets.formats',),
     'train': ('datasets.input',),
-    'evaluate': ('datasets.preparation', 'references', 'bop'),
+    'evaluate': ('datasets.preparation', 'bop'),
 }
-DATASET_PACKAGES = ('formats', 'engine', 'preparation', 'input')
+DATASET_PACKAGES = ('formats', 'engine', 'references', 'preparation', 'input')
 # Everything else in the package (summary, demo, ...) is an entry point: it may import anything, nothing below
 # may import it. Outside the package: train.py, eval.py, data/, bench/.
 OUTSIDE = ('configs', 'bench', 'tests')
@@ -66,6 +66,12 @@ def _unit(module):
   return parts[1] if parts[0] == 'mixri_jax' and len(parts) > 1 else parts[0]
 
 
+def _is_module(name):
+  """Whether the dotted `name` is a module or package of this repository (mixri_jax.datasets.references)."""
+  path = os.path.join(ROOT, *name.split('.'))
+  return os.path.isdir(path) or os.path.isfile(path + '.py')
+
+
 def package_imports():
   """[(file, line, importing unit, imported unit)] for every import of a mixri_jax module (or of configs/, bench/,
   tests/) in the package."""
@@ -81,8 +87,9 @@ def package_imports():
         if isinstance(node, ast.Import):
           modules = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
-          # `from mixri_jax import references` imports the unit references; `from mixri_jax.x import y` the unit x.
-          modules = [f'{node.module}.{alias.name}' if node.module == 'mixri_jax' else node.module
+          # `from mixri_jax import refine` imports the unit refine and `from mixri_jax.datasets import references`
+          # the unit datasets.references (a module or package named); `from mixri_jax.x import y` the unit x.
+          modules = [f'{node.module}.{alias.name}' if _is_module(f'{node.module}.{alias.name}') else node.module
                      for alias in node.names]
         else:
           modules = []
@@ -132,7 +139,7 @@ def test_the_check_catches_the_imports_that_used_to_run_upward():
   assert _unit('mixri_jax.datasets.input.loader') == 'datasets.input' and _unit('mixri_jax.datasets') == 'datasets'
   assert upward([('mixri_jax/demo.py', 1, 'demo', 'train'), ('mixri_jax/evaluate/run.py', 1, 'evaluate', 'bop'),
                  ('mixri_jax/datasets/input/loader.py', 1, 'datasets.input', 'datasets.formats'),
-                 ('mixri_jax/references/bank.py', 1, 'references', 'render')]) == []
+                 ('mixri_jax/datasets/references/bank.py', 1, 'datasets.references', 'render')]) == []
 
 
 def _project_names(path):

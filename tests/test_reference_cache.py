@@ -75,7 +75,7 @@ def test_an_evaluation_with_the_cache_encodes_each_objects_references_once_to_th
 def test_reference_features_on_disk_are_read_back_for_the_same_weights_only(tmp_path, caplog):
   import types  # pylint: disable=import-outside-toplevel
   from mixri_jax.evaluate import methods  # pylint: disable=import-outside-toplevel
-  from mixri_jax.references import References  # pylint: disable=import-outside-toplevel
+  from mixri_jax.datasets.references import References  # pylint: disable=import-outside-toplevel
   calls = []
 
   def encode(images):

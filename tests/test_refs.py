@@ -8,7 +8,7 @@ import trimesh
 from mixri_jax.geometry import camera, rotations
 from mixri_jax.geometry.icosphere import icosphere
 from mixri_jax.mesh import Mesh
-from mixri_jax.references import RefBank, render_bank, render_views, select_views, view_cameras
+from mixri_jax.datasets.references import RefBank, render_bank, render_views, select_views, view_cameras
 
 SIZE = 64  # small views keep the 162-view bank fast; the geometry does not depend on the size
 

@@ -4,7 +4,7 @@ pose; a detection without a mask keeps the PnP pose and is counted; the box's tr
 import numpy as np
 import pytest
 
-from mixri_jax import references
+from mixri_jax.datasets import references
 from mixri_jax.config import check_values, load_config
 from mixri_jax.datasets.engine import synthetic
 from mixri_jax.evaluate import baseline, methods, onboarding, silhouettes

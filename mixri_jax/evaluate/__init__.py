@@ -1,5 +1,5 @@
 """Evaluation on BOP (paper 4; docs/PROTOCOL.md), in the order the data flows (the banks, the S references and
-their correspondences are mixri_jax.references'):
+their correspondences are mixri_jax.datasets.references'):
 
   detections.py  ground-truth visible boxes or a CNOS file, restricted to the BOP19 targets
   onboarding.py  one object ready for inference: model, bank, references, bank descriptors

@@ -20,7 +20,7 @@ import numpy as np
 
 from mixri_jax import mesh as mesh_lib
 from mixri_jax.config import check_values
-from mixri_jax import references
+from mixri_jax.datasets import references
 from mixri_jax.evaluate import methods, onboarding, refining, scenes
 from mixri_jax.evaluate.detections import Detection
 from mixri_jax.evaluate.grouping import pipeline

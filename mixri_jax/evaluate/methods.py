@@ -28,7 +28,7 @@ from mixri_jax.files import atomic_write
 from mixri_jax.evaluate import baseline, descriptors, silhouettes
 from mixri_jax.evaluate.onboarding import (box_distance, num_points, per_query_references, reference_crop,
                                            retrieved_references)
-from mixri_jax.references import References
+from mixri_jax.datasets.references import References
 from mixri_jax.geometry import camera
 
 FALLBACKS = ('none', 'retrieval')

@@ -11,7 +11,7 @@ import ml_collections
 import numpy as np
 
 from mixri_jax import mesh as mesh_lib
-from mixri_jax import references
+from mixri_jax.datasets import references
 from mixri_jax.datasets.formats import bop
 from mixri_jax.evaluate import descriptors
 from mixri_jax.geometry.camera import mask_box

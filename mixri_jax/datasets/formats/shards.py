@@ -3,7 +3,7 @@
   DIR/banks/obj_{obj_id:06d}.npz        references.RefBank (rgb, depth, mask, K, T_m2c of 162 views), compressed
   DIR/banks/obj_{obj_id:06d}.views.npy  the same views uncompressed (views_dtype), memory-mapped by the
                                         preparation (depth, cameras) and the loader (rgb of S views)
-  DIR/banks/obj_{obj_id:06d}.key.json   what the bank was rendered from (references/cache.py)
+  DIR/banks/obj_{obj_id:06d}.key.json   what the bank was rendered from (datasets/references/cache.py)
   DIR/{split}/shard-{index:06d}.array_record  an ArrayRecord file of n records, record k the bytes of sample k
                                         (one sample_dtype record), each compressed alone (COMPRESSION)
   DIR/{split}/shard-{index:06d}.banks.json  the keys of the banks the shard's samples were made from

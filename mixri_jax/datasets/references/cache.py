@@ -27,7 +27,7 @@ from absl import logging
 from mixri_jax.datasets.formats import bop, shards
 from mixri_jax.files import FormatError, copy_in, copy_out, exists, is_local, load_json, user_cache_dir, write_json
 from mixri_jax.mesh import Mesh, load_mesh
-from mixri_jax.references.bank import RefBank, render_bank
+from mixri_jax.datasets.references.bank import RefBank, render_bank
 
 # Part of every key: bump it when render_bank or RefBank.save change what a bank of the same mesh holds.
 BANK_FORMAT = 1

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 
 from mixri_jax import correspond
-from mixri_jax.references.bank import RefBank
+from mixri_jax.datasets.references.bank import RefBank
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,10 +11,10 @@ docs/PROTOCOL.md):
 Preparation (datasets/preparation) and evaluation (evaluate/) import it; the training loader reads the views
 files it writes through their format alone (datasets/formats/shards.py), never the renderer.
 """
-from mixri_jax.references.bank import RefBank, render_bank, render_views, view_cameras
-from mixri_jax.references.cache import BankCache, bank_cache, default_cache_root, mesh_bank
-from mixri_jax.references.correspondences import References, correspond_views
-from mixri_jax.references.selection import fps_views, nearest_views, neighbour_views, select_views
+from mixri_jax.datasets.references.bank import RefBank, render_bank, render_views, view_cameras
+from mixri_jax.datasets.references.cache import BankCache, bank_cache, default_cache_root, mesh_bank
+from mixri_jax.datasets.references.correspondences import References, correspond_views
+from mixri_jax.datasets.references.selection import fps_views, nearest_views, neighbour_views, select_views
 
 __all__ = ['BankCache', 'RefBank', 'References', 'bank_cache', 'correspond_views', 'default_cache_root',
            'fps_views', 'mesh_bank', 'nearest_views', 'neighbour_views', 'render_bank', 'render_views',
