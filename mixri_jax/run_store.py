@@ -1,5 +1,5 @@
-"""A training run's folder, WORKDIR, in one place: what lies there, found and its small files read and written
-here alone.
+"""A training run's folder, WORKDIR, known in one place: where each of its files lies, and its small files read
+and written.
 
   WORKDIR/config.json                  the run's config, recorded once it is known to fit the checkpoints
   WORKDIR/metrics.jsonl                one record per logged step (train/metrics.py appends them)

@@ -14,10 +14,10 @@ from tqdm import tqdm
 from mixri_jax import schema
 from mixri_jax.config import check_values, differences
 from mixri_jax.datasets.input.loader import DEVICE_KEYS, IteratorState, Loader
+from mixri_jax.run_store import RunStore
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.state import TrainState
-from mixri_jax.run_store import RunStore
 from mixri_jax.train.step import Recipe, jit_eval_step, recipe
 from mixri_jax.train.workdir_lock import WorkdirLock, WorkdirLocked
 from mixri_jax.user_errors import UserError

@@ -24,7 +24,7 @@ def _plain(value):
   return value if math.isfinite(value) else None
 
 
-def _event_writer(workdir, resume_step: int):
+def _event_writer(store: RunStore, resume_step: int):
   """A tensorboardX SummaryWriter on WORKDIR. A resumed run purges the events a killed run wrote after
   `resume_step`, as it drops their metrics.jsonl records."""
   try:
@@ -32,7 +32,7 @@ def _event_writer(workdir, resume_step: int):
   except ImportError:
     raise ImportError('config.tensorboard=True needs tensorboardX: pip install tensorboardX==2.6.5') from None
   # The suffix keeps two writers of one second (a quick resume) from sharing, and truncating, one file.
-  return tensorboardX.SummaryWriter(str(workdir.root), purge_step=resume_step + 1 if resume_step > 0 else None,
+  return tensorboardX.SummaryWriter(str(store.root), purge_step=resume_step + 1 if resume_step > 0 else None,
                                     filename_suffix=f'.{os.getpid()}.from{resume_step}')
 
 
