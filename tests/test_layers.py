@@ -2,6 +2,7 @@
 training and evaluation, then the entry points. Walks every import of the package, those inside functions too."""
 import ast
 import os
+import re
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -175,4 +176,12 @@ def test_every_script_outside_the_package_imports_what_exists():
 
   missing = [f'{os.path.relpath(path, ROOT)}:{line}: {why}' for path in scripts
              for line, module, name in _project_names(path) if (why := unresolved(module, name))]
-  assert len(scripts) > 20 and missing == []
+  # The shell scripts' inline Python (`python -c "from mixri_jax... import ..."`) too.
+  shells = [os.path.join(ROOT, folder, name) for folder in ('bench', os.path.join('bench', 'accuracy'))
+            for name in sorted(os.listdir(os.path.join(ROOT, folder))) if name.endswith('.sh')]
+  for path in shells:
+    for number, text in enumerate(open(path), start=1):
+      if (found := re.match(r'\s*from (mixri_jax[\w.]*) import ([\w, ]+)$', text)):
+        missing += [f'{os.path.relpath(path, ROOT)}:{number}: {why}' for name in found.group(2).split(',')
+                    if (why := unresolved(found.group(1), name.strip()))]
+  assert len(scripts) > 20 and len(shells) > 5 and missing == []

@@ -26,8 +26,8 @@ arm() {  # NAME (letters and digits: a BOP method name) WORKDIR [model overrides
     --detections "$DETECTIONS" --output "$OUT/${name}_synth-test.csv" "$@" 2>"$OUT/$name.log" | tail -n 1 >"$OUT/$name.json"
   $PY -c "
 import json
-from mixri_jax.train.metrics import read_metrics
-val = [r for r in read_metrics('$workdir') if r.get('step') == $STEP and 'val_loss' in r]
+from mixri_jax.run_store import RunStore
+val = [r for r in RunStore('$workdir').read_metrics() if r.get('step') == $STEP and 'val_loss' in r]
 ar = json.load(open('$OUT/$name.json'))
 print(json.dumps({'arm': '$name', 'step': $STEP, 'AR': ar['AR'], 'val_uv_error_px': val[-1]['val_uv_error_px'],
                   'val_occ_accuracy': val[-1]['val_occ_accuracy']}))" | tee -a "$OUT/table4.jsonl"
