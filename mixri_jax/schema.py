@@ -278,7 +278,8 @@ TABLE = (
       'matches the mask (evaluate/silhouettes.py)'),
     F('test.refiner', '', TEXT,
       "'' (Table 1: no refinement) | a refiner params file (config.refiner's network: ours, or MegaPose's "
-      'converted): each pose then refined by render and compare (Table 5; mixri_jax/refine/)'),
+      "converted) or a finished refiner run's folder (its refiner.msgpack): each pose then refined by render "
+      'and compare (Table 5; mixri_jax/refine/)'),
     F('test.refiner_iterations', 5, COUNT, 'render-and-compare iterations of test.refiner (MegaPose: 5)'),
     F('test.pnp_refine', 'none', one_of('none', 'lm'),
       "'none' (the paper) | 'lm': Levenberg-Marquardt on RANSAC's inliers after the SQPnP refit (a "

@@ -92,7 +92,15 @@ def test_a_resumed_run_ends_where_an_uninterrupted_one_does(source, tmp_path):
   loaded = refiner_params.load(config.test.refiner, config.refiner)
   for a, b in zip(jax.tree.leaves(straight.params), jax.tree.leaves(loaded)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert load_refiner(config) is not None
+  shared = {}
+  assert load_refiner(config, shared) is not None
+  # test.refiner may name the run's folder instead: its refiner.msgpack, the refiner loaded from that file.
+  folder = config.copy_and_resolve_references()
+  folder.test.refiner = str(tmp_path / 'straight')
+  assert load_refiner(folder, shared) is shared[next(iter(shared))] and len(shared) == 1
+  folder.test.refiner = str(tmp_path / 'cut' / 'checkpoints')  # a folder, but no refiner run's
+  with pytest.raises(FileNotFoundError, match='refiner.msgpack: test.refiner names a refiner run without'):
+    load_refiner(folder)
   # train_refiner.py --export writes the newest checkpoint as the same file; a workdir without one is refused.
   exported = str(tmp_path / 'exported.msgpack')
   refiner_training.export_newest(_config(source, 4), str(tmp_path / 'straight'), exported)

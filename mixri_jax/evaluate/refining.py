@@ -17,12 +17,15 @@ import dataclasses
 
 import jax
 import numpy as np
+from etils import epath
 
 from mixri_jax.evaluate.batching import PaddedJit
+from mixri_jax.files import exists
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine import views
 from mixri_jax.refine.network import Refiner, input_channels
 from mixri_jax.refine.update import update_poses
+from mixri_jax.run_store import RunStore
 
 REFINED = 'refined'
 
@@ -124,11 +127,17 @@ class PoseRefiner:
 
 
 def load_refiner(config, shared: dict | None = None) -> PoseRefiner | None:
-  """The PoseRefiner of config.test.refiner (None without one), its params checked against config.refiner
-  (a one-line ValueError naming the file otherwise); one per file and batch sizes in `shared`."""
+  """The PoseRefiner of config.test.refiner (None without one): a refiner params file, or a refiner training
+  run's folder (its refiner.msgpack, written when the run ends; run_store), its params checked against
+  config.refiner (a one-line ValueError naming the file otherwise); one per file and batch sizes in `shared`."""
   path = config.test.refiner
   if not path:
     return None
+  if epath.Path(path).is_dir():
+    path = str(RunStore(path).refiner_params)
+    if not exists(path):
+      raise FileNotFoundError(f'{path}: test.refiner names a refiner run without its params file (written when '
+                              'the run ends; train_refiner.py --export writes its newest checkpoint as one)')
   shared = {} if shared is None else shared
   key = ('refiner', path, config.refiner.to_json(), tuple(config.test.batch_sizes))
   if key not in shared:
