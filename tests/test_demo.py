@@ -188,10 +188,11 @@ def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_mode
   assert [label for label, _ in shipped_rows][3:] == [refined_label]
   assert 0 <= shipped_rows[3][1]['AR'] <= 1 and any(line.startswith(refined_label) for line in printed.splitlines())
 
-  # Another model: its own workdir, where one shared runs/demo used to refuse the first one's checkpoints. Its
-  # evaluation is the one above: left out here.
+  # Another config a resumed run would refuse (another model, here another seed: the same programs, which the
+  # compilation cache holds): its own workdir, where one shared runs/demo used to refuse the first one's
+  # checkpoints. Its evaluation is the one above: left out here.
   monkeypatch.setattr(demo, 'evaluate_methods', lambda *args, **kwargs: [])
-  config, overrides = _tiny(data, **{'model.dim': 16})
+  config, overrides = _tiny(data, seed=1)
   demo.run(config, 'configs/tiny.py', overrides, train=True, params_path=shipped, progress=False)
   other = f'demo-{demo.demo_name("configs/tiny.py", overrides)}'
   assert other != 'demo-tiny' and os.path.isdir(tmp_path / 'runs' / other / 'checkpoints')
