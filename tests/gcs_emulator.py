@@ -2,13 +2,14 @@
 
 The parts of GCS's JSON API that the readers and writers use: an object's metadata (GET /storage/v1/b/B/o/NAME),
 its bytes with or without a Range header (?alt=media, also under /download/), listing by prefix
-(GET /storage/v1/b/B/o?prefix=P, with a delimiter as folders, and tensorstore's startOffset/endOffset), uploads (gcsfs's single-request
-multipart and resumable ones: a POST, then the chunks to the session it names; tensorstore's uploadType=media),
-DELETE, copies (rewriteTo, copyTo) and moves (moveTo: gcsfs's rename). Every object has a generation, bumped by each write, which
-the ifGenerationMatch / ifGenerationNotMatch preconditions that tensorstore's writes and cached reads send are
-checked against (412 / 304). array_record's C++ reader finds it through CLOUD_STORAGE_EMULATOR_ENDPOINT, gcsfs
-(etils.epath's gs://) through STORAGE_EMULATOR_HOST, tensorstore (orbax's arrays) through TENSORSTORE_GCS_HTTP_URL
-with a fixed token (GOOGLE_AUTH_TOKEN_FOR_TESTING); none looks for credentials.
+(GET /storage/v1/b/B/o?prefix=P, with a delimiter as folders, and tensorstore's startOffset/endOffset), uploads
+(gcsfs's single-request multipart and resumable ones: a POST, then the chunks to the session it names;
+tensorstore's uploadType=media), DELETE, copies (rewriteTo, copyTo) and moves (moveTo: gcsfs's rename). Every
+object has a generation, bumped by each write, which the ifGenerationMatch / ifGenerationNotMatch preconditions
+that tensorstore's writes and cached reads send are checked against (412 / 304). array_record's C++ reader finds
+it through CLOUD_STORAGE_EMULATOR_ENDPOINT, gcsfs (etils.epath's gs://) through STORAGE_EMULATOR_HOST,
+tensorstore (orbax's arrays) through TENSORSTORE_GCS_HTTP_URL with a fixed token (GOOGLE_AUTH_TOKEN_FOR_TESTING);
+none looks for credentials.
 
   with gcs_emulator.serve(folder, 'bucket', monkeypatch) as requests:
     ...  # gs://bucket/X is folder/X; `requests` lists (method, path, range) of every request served
@@ -17,6 +18,7 @@ import base64
 import contextlib
 import hashlib
 import http.server
+import itertools
 import json
 import os
 import re
@@ -31,7 +33,7 @@ os.environ.setdefault('GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT', 'false')
 
 class _Handler(http.server.BaseHTTPRequestHandler):
   protocol_version = 'HTTP/1.1'
-  folder, bucket, log, uploads, generations, lock = None, None, None, None, None, None
+  folder, bucket, log, uploads, generations, clock, lock = None, None, None, None, None, None, None
 
   def log_message(self, *unused):
     pass
@@ -64,7 +66,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
     with open(path + '.part', 'wb') as f:
       f.write(data)
     os.replace(path + '.part', path)
-    self.generations[name] = max(self._generation(name), 1) + 1
+    self.generations[name] = next(self.clock)  # never one an earlier object of the name had, as on GCS
     return self._metadata(name, path)
 
   def _metadata(self, name, path):
@@ -215,7 +217,8 @@ def serve(folder, bucket, monkeypatch):
   [(method, path, Range header)]."""
   log = []
   handler = type('Handler', (_Handler,), {'folder': str(folder), 'bucket': bucket, 'log': log, 'uploads': {},
-                                          'generations': {}, 'lock': threading.Lock()})
+                                          'generations': {}, 'clock': itertools.count(2),
+                                          'lock': threading.Lock()})
   server = http.server.ThreadingHTTPServer(('127.0.0.1', 0), handler)
   server.handle_error = lambda *unused: None  # a reader that has what it needs may hang up mid-answer
   thread = threading.Thread(target=server.serve_forever, daemon=True)

@@ -25,9 +25,9 @@ import tempfile
 from absl import logging
 
 from mixri_jax.datasets.formats import bop, shards
+from mixri_jax.datasets.references.bank import RefBank, render_bank
 from mixri_jax.files import FormatError, copy_in, copy_out, exists, is_local, load_json, user_cache_dir, write_json
 from mixri_jax.mesh import Mesh, load_mesh
-from mixri_jax.datasets.references.bank import RefBank, render_bank
 
 # Part of every key: bump it when render_bank or RefBank.save change what a bank of the same mesh holds.
 BANK_FORMAT = 1
@@ -179,8 +179,7 @@ class BankCache:
       self._views.pop(obj_id, None)
       mesh = mesh if mesh is not None else self._load_mesh(obj_id)
       logging.info('rendering the reference bank of object %d (%s) into %s', obj_id, mesh.name, bank_path)
-      bank = render_bank(mesh, size=self.image_size, subdivisions=SUBDIVISIONS,
-                              distance_factor=DISTANCE_FACTOR)
+      bank = render_bank(mesh, size=self.image_size, subdivisions=SUBDIVISIONS, distance_factor=DISTANCE_FACTOR)
       if not bank.mask.any():
         raise ValueError(f'{mesh.name or f"object {obj_id}"}: object {obj_id} shows in none of its {len(bank)} '
                          'reference views; its bank is not stored')
@@ -239,8 +238,8 @@ def default_cache_root() -> str:
 
 
 def mesh_bank(mesh: Mesh, cache_root: str, size: int) -> RefBank:
-  """The bank of a mesh of one's own (evaluate/estimator.py, predict): CACHE_ROOT/<mesh digest>/obj_000000_{size}px.npz,
-  one folder per mesh content, so that any file or label with the same mesh reuses it and an edited mesh is
-  rendered again (BankCache's key)."""
+  """The bank of a mesh of one's own (evaluate/estimator.py, predict):
+  CACHE_ROOT/<mesh digest>/obj_000000_{size}px.npz, one folder per mesh content, so that any file or label with
+  the same mesh reuses it and an edited mesh is rendered again (BankCache's key)."""
   folder = os.path.join(cache_root or default_cache_root(), mesh.digest[:32])
   return BankCache(folder, size, lambda obj_id: mesh, suffix=f'_{size}px').bank(0, mesh)
