@@ -195,7 +195,7 @@ def sweep(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, det
   for overrides, setting_config in zip(settings, configs):
     params, step = params_of.get((setting_config.model.to_json(), overrides.get(STEP, checkpoint)), (None, None))
     jobs.append(Setting(setting_name(overrides), setting_config, setting_output(output, overrides), params,
-                        step=step if needs_network(setting_config) else None))
+                        step=step))  # (None, None) where the setting needs no network
   rows = []
   for done in evaluate_settings(jobs, dataset_dir, detections, split, strict, progress, shared):
     rows.append(summary_row(done))
