@@ -83,6 +83,8 @@ def test_select_views_is_seeded_and_spread(bank):
   R = bank.T_m2c[chosen, :3, :3].astype(np.float64)
   spread = rotations.out_of_plane_distance(R[:, None], R[None, :]) + np.eye(12)
   assert spread.min() * 180 > 45.0
+  with pytest.raises(ValueError, match=f'num_refs={len(bank) + 1}: the bank has only {len(bank)} views'):
+    select_views(bank.T_m2c, len(bank) + 1, np.random.default_rng(7))
   assert len(bank.take(chosen)) == 12
 
 

@@ -92,7 +92,7 @@ def prepare(obj_id: int, mesh: mesh_lib.Mesh, bank: references.RefBank, config: 
   obj = OnboardedObject(obj_id, mesh, bank)
   if c.reference_selection == 'fps':  # the retrieval baseline retrieves among these too (test.retrieval_among)
     rng = object_rng(config.seed, obj_id)
-    views = references.fps_views(bank.T_m2c, c.num_refs, rng)
+    views = references.select_views(bank.T_m2c, c.num_refs, rng)
     obj.fps = references.correspond_views(bank, views, num_points(config), rng, config.data.occlusion_tau,
                                           config.data.erode_iterations)
   if network is not None:
@@ -116,7 +116,7 @@ def per_query_references(obj: OnboardedObject, seed: int, config: ml_collections
   """test.fps_per_query: S FPS views from a start drawn for one detection (`seed`, its index in the detection
   list, so that a run is reproducible), and their correspondences; nothing is kept."""
   rng = np.random.default_rng([config.seed, obj.obj_id, 0, int(seed)])
-  views = references.fps_views(obj.bank.T_m2c, config.test.num_refs, rng)
+  views = references.select_views(obj.bank.T_m2c, config.test.num_refs, rng)
   return references.correspond_views(obj.bank, views, num_points(config), rng, config.data.occlusion_tau,
                                      config.data.erode_iterations)
 

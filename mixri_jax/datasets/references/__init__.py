@@ -14,8 +14,8 @@ files it writes through their format alone (datasets/formats/shards.py), never t
 from mixri_jax.datasets.references.bank import RefBank, render_bank, render_views, view_cameras
 from mixri_jax.datasets.references.cache import BankCache, bank_cache, default_cache_root, mesh_bank
 from mixri_jax.datasets.references.correspondences import References, correspond_views
-from mixri_jax.datasets.references.selection import fps_views, nearest_views, neighbour_views, select_views
+from mixri_jax.datasets.references.selection import nearest_views, neighbour_views, select_views
 
 __all__ = ['BankCache', 'RefBank', 'References', 'bank_cache', 'correspond_views', 'default_cache_root',
-           'fps_views', 'mesh_bank', 'nearest_views', 'neighbour_views', 'render_bank', 'render_views',
-           'select_views', 'view_cameras']
+           'mesh_bank', 'nearest_views', 'neighbour_views', 'render_bank', 'render_views', 'select_views',
+           'view_cameras']

@@ -34,15 +34,11 @@ def nearest_views(T_m2c: np.ndarray, R_query: np.ndarray, num_views: int, rng: n
 def select_views(T_m2c: np.ndarray, num_views: int, rng: np.random.Generator) -> np.ndarray:
   """S views by farthest point sampling on the out-of-plane distance, from a random first view.
 
-  T_m2c: [V, 4, 4] poses of the candidate views; rng: seeded per inference. Returns indices [S] int64.
+  T_m2c: [V, 4, 4] poses of the candidate views; rng: seeded per inference. Returns indices [S] int64. A
+  ValueError where the bank has fewer than `num_views` views (before the V x V distances are computed).
   """
+  if num_views > len(T_m2c):
+    raise ValueError(f'num_refs={num_views}: the bank has only {len(T_m2c)} views')
   R = np.asarray(T_m2c, dtype=np.float64)[:, :3, :3]
   distances = out_of_plane_distance(R[:, None], R[None, :])
   return farthest_point_sampling(distances, num_views, rng)
-
-
-def fps_views(T_m2c: np.ndarray, num_refs: int, rng: np.random.Generator) -> np.ndarray:
-  """MixRI's references: select_views, with a ValueError where the bank has fewer than `num_refs` views."""
-  if num_refs > len(T_m2c):
-    raise ValueError(f'num_refs={num_refs}: the bank has only {len(T_m2c)} views')
-  return select_views(T_m2c, num_refs, rng)
