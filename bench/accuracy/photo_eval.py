@@ -224,21 +224,21 @@ def main(argv):
                               params))
     for done in evaluate_settings(settings, dataset_dir, _DETECTIONS.value, progress=False, shared=shared,
                                   keep_going=False):
-      method, evaluator, estimates, scores, run_config = (done.setting.name, done.evaluator, done.estimates,
-                                                          done.scores, done.setting.config)
-      runs[method] = (evaluator, estimates, run_config)
-      lines.append(score_line(method, scores))
+      method = done.setting.name
+      runs[method] = done
+      lines.append(score_line(method, done.scores))
       print(f'{name} {method}: ' + ' '.join(f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
                                            for k, v in lines[-1].items() if k != 'method'), flush=True)
       if _DIAGNOSE.value and method == 'network':
-        found = diagnose(evaluator, params, [(d, e) for d, e in estimates], run_config)
+        found = diagnose(done.evaluator, params, list(done.estimates), done.setting.config)
         write_json(os.path.join(_OUT.value, name, 'diagnosis.json'), found)
         print(f'{name} diagnosis: ' + ' '.join(f'{k} {v:.4g}' for k, v in found.items()), flush=True)
         lines.append({'method': 'diagnosis', **found})
     for setting in _FALLBACK.value:
-      evaluator, network_estimates, run_config = runs['network']
+      network = runs['network']
       output = os.path.join(_OUT.value, name, 'fallback', setting.replace(':', '_'), f'mixri_{name}-test.csv')
-      lines.append(replay_fallback(evaluator, network_estimates, runs['retrieval'][1], run_config, setting, output))
+      lines.append(replay_fallback(network.evaluator, network.estimates, runs['retrieval'].estimates,
+                                   network.setting.config, setting, output))
       print(f'{name} ' + ' '.join(f'{k} {v:.4g}' if isinstance(v, float) else f'{k} {v}'
                                   for k, v in lines[-1].items()), flush=True)
     everything[name] = lines

@@ -20,7 +20,6 @@ import numpy as np
 from etils import epath
 
 from mixri_jax.evaluate.batching import PaddedJit
-from mixri_jax.files import exists
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine import views
 from mixri_jax.refine.network import Refiner, input_channels
@@ -134,10 +133,11 @@ def load_refiner(config, shared: dict | None = None) -> PoseRefiner | None:
   if not path:
     return None
   if epath.Path(path).is_dir():
-    path = str(RunStore(path).refiner_params)
-    if not exists(path):
-      raise FileNotFoundError(f'{path}: test.refiner names a refiner run without its params file (written when '
+    params = RunStore(path).refiner_params
+    if not params.exists():
+      raise FileNotFoundError(f'{params}: test.refiner names a refiner run without its params file (written when '
                               'the run ends; train_refiner.py --export writes its newest checkpoint as one)')
+    path = str(params)
   shared = {} if shared is None else shared
   key = ('refiner', path, config.refiner.to_json(), tuple(config.test.batch_sizes))
   if key not in shared:

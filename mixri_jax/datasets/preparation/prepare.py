@@ -19,8 +19,8 @@ import tqdm
 from absl import logging
 
 from mixri_jax import correspond, schema
-from mixri_jax.datasets import references
 from mixri_jax.config import flat_fields, upgrade_flat
+from mixri_jax.datasets import references
 from mixri_jax.datasets.formats import gso_1m, megapose_gso
 from mixri_jax.datasets.formats import shards
 from mixri_jax.files import FormatError, exists, is_local, load_json, remove, write_json
