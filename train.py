@@ -41,21 +41,25 @@ def _quiet_orbax(record: std_logging.LogRecord) -> bool:
   return True
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f'unexpected arguments: {argv[1:]}')
-  logging.get_absl_handler().addFilter(_quiet_orbax)
-  sys.unraisablehook = checkpoints.quiet_closed_loops(sys.unraisablehook)
-  config = _CONFIG.value
+def run(config, workdir: str):
+  """What train.py does with its config and workdir once the command line is read (the tests call it too)."""
   check_values(config)  # every field, before the params, the BOP evaluation or the model are touched
   distributed.initialize(config.distributed)  # before anything touches a JAX backend, as loading params does
   # A fine-tune's starting params, checked against config.model before anything is written.
   init_params = load_params(config.init_params, config)[0] if config.init_params else None
   # The BOP evaluation of config.bop_evals (none by default) checks its inputs before training starts.
-  on_validation = training_evaluation(config, _WORKDIR.value)
+  on_validation = training_evaluation(config, workdir)
   # The data stage: config.data.dataset_dir, or the embedded dataset, prepared before training starts.
   dataset_dir = embedded.training_data(config)
-  train_and_validate(config, _WORKDIR.value, dataset_dir, on_validation=on_validation, init_params=init_params)
+  return train_and_validate(config, workdir, dataset_dir, on_validation=on_validation, init_params=init_params)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f'unexpected arguments: {argv[1:]}')
+  logging.get_absl_handler().addFilter(_quiet_orbax)
+  sys.unraisablehook = checkpoints.quiet_closed_loops(sys.unraisablehook)
+  run(_CONFIG.value, _WORKDIR.value)
 
 
 if __name__ == '__main__':

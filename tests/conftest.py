@@ -50,7 +50,7 @@ def compilation_cache(train_cache):  # pylint: disable=redefined-outer-name
 @pytest.fixture(scope='session')
 def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined-outer-name
   """One uninterrupted single-process, single-device train.py run of the tiny config for train_runs.STEPS
-  steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, by the first
+  steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, in the first
   test process that asks (the others wait for it on a lock and read the same run)."""
   import fcntl
   import train_runs
@@ -60,7 +60,7 @@ def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined
     fcntl.flock(lock, fcntl.LOCK_EX)
     if not (root / 'train_reference.done').exists():
       shutil.rmtree(workdir, ignore_errors=True)  # a run cut short by a failed process
-      train_runs.train(str(workdir), train_cache)
+      train_runs.train_here(str(workdir))
       (root / 'train_reference.done').touch()
   return str(workdir), train_runs.losses(str(workdir))
 

@@ -22,7 +22,7 @@ from mixri_jax.run_store import RunStore
 pytestmark = pytest.mark.slow  # two train.py runs and two evaluations
 
 
-def test_a_gs_workdir_trains_resumes_evaluates_and_exports_as_a_local_one(train_reference, train_cache, tmp_path,
+def test_a_gs_workdir_trains_resumes_evaluates_and_exports_as_a_local_one(train_reference, tmp_path,
                                                                             tmp_path_factory, monkeypatch):
   local, reference_losses = train_reference
   dataset = small_bop_dataset(tmp_path_factory)
@@ -32,9 +32,9 @@ def test_a_gs_workdir_trains_resumes_evaluates_and_exports_as_a_local_one(train_
   bucket.mkdir()
   with gcs_emulator.serve(bucket, 'mixri-test', monkeypatch) as requests:
     run = 'gs://mixri-test/run'
-    train_runs.train(run, train_cache, '--config.stop_at_step=16')
+    train_runs.train_here(run, {'stop_at_step': 16})
     assert RunStore(run).saved_steps() == [16] and not (bucket / 'run' / 'lock').exists()
-    train_runs.train(run, train_cache)  # resumes at 16
+    train_runs.train_here(run)  # resumes at 16
     assert RunStore(run).saved_steps() == [16, 32, 48]
     assert [r['loss'] for r in RunStore(run).read_metrics() if 'loss' in r] == reference_losses
     assert RunStore(run).read_config()['total_steps'] == train_runs.STEPS

@@ -1,5 +1,6 @@
-"""A run of train.py (the tiny config, in subprocesses) stopped in every way a run stops, then continued by the
-same command: it ends as if never stopped, bitwise (the helpers and the reference run: tests/train_runs.py)."""
+"""A run of train.py (the tiny config) stopped in every way a run stops, then continued by the same command: it
+ends as if never stopped, bitwise (the helpers and the reference run: tests/train_runs.py). The killed run is a
+subprocess, the runs that need no process of their own run train.py's `run` in this one."""
 import json
 import os
 import re
@@ -12,7 +13,7 @@ import pytest
 
 import train_runs as runs
 
-pytestmark = pytest.mark.slow  # trains the tiny config in subprocesses (resume after SIGKILL, truncation, limits)
+pytestmark = pytest.mark.slow  # trains the tiny config (resume after SIGKILL, truncation, limits)
 
 
 def test_a_killed_run_restarted_ends_as_if_never_stopped(train_reference, train_cache, tmp_path):
@@ -33,29 +34,29 @@ def test_a_killed_run_restarted_ends_as_if_never_stopped(train_reference, train_
   assert runs.losses(workdir) == train_reference[1]  # bitwise, though the reference read its batches in-process
 
 
-def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(train_reference, train_cache, tmp_path):
+def test_a_truncated_latest_checkpoint_is_reported_and_the_previous_resumed(train_reference, tmp_path):
   workdir = str(tmp_path / 'run')
   shutil.copytree(train_reference[0], workdir)
   for root, _, files in os.walk(os.path.join(workdir, 'checkpoints', str(runs.STEPS), 'state')):
     for name in files:
       path = os.path.join(root, name)
       os.truncate(path, os.path.getsize(path) // 2)
-  log = runs.train(workdir, train_cache)
+  log = runs.train_here(workdir)
   assert f'checkpoints{os.sep}{runs.STEPS} cannot be read' in log and 'cannot be restored' in log
   assert f'resuming from step {runs.STEPS - runs.EVERY}' in log
   assert runs.losses(workdir) == train_reference[1]
   assert os.path.isdir(os.path.join(workdir, 'checkpoints_unreadable', str(runs.STEPS)))
 
 
-def test_runs_stopped_by_time_and_at_a_step_are_each_the_start_of_the_long_run(train_reference, train_cache, tmp_path):
+def test_runs_stopped_by_time_and_at_a_step_are_each_the_start_of_the_long_run(train_reference, tmp_path):
   """Out of time after its first step, the run saves; the same command with stop_at_step continues it and stops at
   that step, saving; the same command without a limit ends where the reference does."""
   workdir = str(tmp_path)
-  log = runs.train(workdir, train_cache, '--config.train_minutes=1e-9')  # out of time after its first step
+  log = runs.train_here(workdir, {'train_minutes': 1e-9})  # out of time after its first step
   assert 'train_minutes' in log and os.path.isdir(os.path.join(workdir, 'checkpoints', '1'))
-  log = runs.train(workdir, train_cache, f'--config.stop_at_step={runs.STEPS - 1}')
+  log = runs.train_here(workdir, {'stop_at_step': runs.STEPS - 1})
   assert re.search(r'resuming from step 1$', log, re.M) and 'stop_at_step' in log
   assert os.path.isdir(os.path.join(workdir, 'checkpoints', str(runs.STEPS - 1)))
   assert runs.losses(workdir) == train_reference[1][:runs.STEPS - 1]
-  runs.train(workdir, train_cache)
+  runs.train_here(workdir)
   assert runs.losses(workdir) == train_reference[1]

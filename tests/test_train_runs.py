@@ -1,9 +1,8 @@
-"""The tiny config trained end to end by train.py in subprocesses: the run's records and checkpoints, data
-parallelism over devices and processes giving the losses of one, and a fine-tune from exported params (the
-helpers and the reference run: tests/train_runs.py)."""
+"""The tiny config trained end to end by train.py: the run's records and checkpoints, data parallelism over
+devices and processes (subprocesses) giving the losses of one, and a fine-tune from exported params (the helpers
+and the reference run: tests/train_runs.py)."""
 import json
 import os
-import subprocess
 
 import numpy as np
 import pytest
@@ -12,7 +11,7 @@ import train_runs as runs
 from mixri_jax import pretrained
 from mixri_jax.config import load_config
 
-pytestmark = pytest.mark.slow  # trains the tiny config in subprocesses (devices, hosts, fine-tuning)
+pytestmark = pytest.mark.slow  # trains the tiny config (devices and hosts in subprocesses, fine-tuning)
 
 
 def test_tiny_trains_end_to_end(train_reference):
@@ -37,30 +36,29 @@ def test_tiny_trains_end_to_end(train_reference):
 
 
 def test_four_devices_give_the_losses_of_one(train_reference, train_cache, tmp_path):
-  runs.train(str(tmp_path), train_cache, *runs.SHORT, devices=4)
+  runs.train(str(tmp_path), train_cache, runs.SHORT, devices=4)
   np.testing.assert_allclose(runs.losses(str(tmp_path)), train_reference[1][:5], rtol=1e-5)
 
 
 def test_two_processes_give_the_losses_of_one(train_reference, train_cache, tmp_path):
-  runs.train_two_processes(str(tmp_path), train_cache, *runs.SHORT)
+  runs.train_two_processes(str(tmp_path), train_cache, runs.SHORT)
   np.testing.assert_allclose(runs.losses(str(tmp_path)), train_reference[1][:5], rtol=1e-5)
 
 
 def test_a_run_fine_tuned_from_exported_params_starts_from_them(train_reference, train_cache, tmp_path):
   params = str(tmp_path / 'tiny.msgpack')  # exported here; its command line: tests/test_demo.py
-  pretrained.export(train_reference[0], load_config(runs.FLAGS[1]), params, runs.FLAGS[1])
+  pretrained.export(train_reference[0], load_config(runs.TINY), params, runs.TINY)
   workdir = str(tmp_path / 'run')
-  runs.train(workdir, train_cache, *runs.SHORT, f'--config.init_params={params}')
+  runs.train_here(workdir, {**runs.SHORT, 'init_params': params})
   # The same batches as the reference's first 5 steps, seen by the reference's trained parameters: lower losses.
   losses = runs.losses(workdir)
   assert len(losses) == 5 and np.mean(losses) < 0.98 * np.mean(train_reference[1][:5]), (losses, train_reference[1][:5])
   # Two processes load the file too (after joining the job: loading touches the JAX backend) and agree.
-  runs.train_two_processes(str(tmp_path / 'two'), train_cache, *runs.SHORT, f'--config.init_params={params}')
+  runs.train_two_processes(str(tmp_path / 'two'), train_cache, {**runs.SHORT, 'init_params': params})
   np.testing.assert_allclose(runs.losses(str(tmp_path / 'two')), losses, rtol=1e-5)
   # Parameters of another network are refused in one line naming the file, before the run writes anything.
   other = os.path.join(runs.ROOT, 'pretrained', 'cpu.msgpack')
-  refused = subprocess.run(runs.command(str(tmp_path / 'other'), *runs.SHORT, f'--config.init_params={other}'),
-                           env=runs.env(train_cache), cwd=runs.ROOT, capture_output=True, text=True, timeout=600)
-  last = refused.stderr.strip().splitlines()[-1]  # names the params file or the provenance JSON beside it
-  assert refused.returncode != 0 and os.path.splitext(other)[0] in last and 'config.model' in last, last
+  with pytest.raises(ValueError, match='config.model') as refused:  # train.py prints it as its one line
+    runs.train_here(str(tmp_path / 'other'), {**runs.SHORT, 'init_params': other})
+  assert os.path.splitext(other)[0] in str(refused.value)  # the params file or the provenance JSON beside it
   assert not os.path.exists(str(tmp_path / 'other' / 'checkpoints'))

@@ -18,7 +18,7 @@ from mixri_jax.run_store import RunStore
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.state import TrainState
-from mixri_jax.train.step import Recipe, jit_eval_step, recipe
+from mixri_jax.train.step import Recipe, recipe
 from mixri_jax.train.workdir_lock import WorkdirLock, WorkdirLocked
 from mixri_jax.user_errors import UserError
 
@@ -147,7 +147,7 @@ def train_and_validate(config: ml_collections.ConfigDict, workdir: str, dataset_
   try:
     check_resume_config(config, store)
     parts = recipe(config)
-    init = jax.jit(parts.init, out_shardings=distributed.replicated(mesh))
+    init = parts.jit_init(mesh)
     abstract = _abstract_state(mesh, init, config.seed)
     manager = checkpoints.make_manager(store, config.keep_checkpoints)
     try:
@@ -215,7 +215,7 @@ def _train(config, store: RunStore, dataset_dir, mesh, manager, abstract, state,
     return state
   writer = MetricsWriter(store, start_step, enabled=is_main, tensorboard=config.tensorboard)
   train_loader, val_loader = _loaders(config, dataset_dir)
-  eval_step = jit_eval_step(mesh, parts.loss_fn)
+  eval_step = parts.jit_eval_step(mesh)
   with contextlib.closing(train_loader.iterate(next_batch, iterator)) as batches, contextlib.closing(writer):
     batch = _to_device(next(batches), mesh)
     # Compiled ahead of the loop, so that the first logged rates and the bar's ETA measure training only.

@@ -4,6 +4,7 @@ The step only maps (state, global batch) to (next state, metrics): no logging, n
 (those live in the loop, outside jit), so the same function runs on one CPU or on every device of every host.
 """
 import dataclasses
+import functools
 from typing import Callable
 
 import jax
@@ -73,16 +74,25 @@ def compiler_options(platform: str, deterministic_gpu: bool = False) -> dict:
   return {}
 
 
-@dataclasses.dataclass(frozen=True)
+# The config fields a train step is made of. A recipe sees these alone, so the runs of one process that agree on
+# them (a resumed run, a run stopped at another step, a fine-tune of the same network) share one recipe, and JAX
+# traces and compiles its steps once: a field the step reads and this list lacks fails at once (the config the
+# recipe holds has no such field), it never goes stale.
+STEP_FIELDS = ('image_size', 'total_steps', 'deterministic_gpu', 'model', 'loss', 'optim', 'data.num_refs',
+               'data.num_points')
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class Recipe:
   """What a MixRI train step is made of, built from a config in this one place (`recipe`): the model, the
-  learning-rate schedule, the optimiser and the loss. train.py's loop, aot.py, the benchmarks and the tests
-  build their steps and states from it."""
-  config: ml_collections.ConfigDict
+  learning-rate schedule, the optimiser and the loss, and their jitted forms over a mesh, each made once.
+  train.py's loop, aot.py, the benchmarks and the tests build their steps and states from it."""
+  config: ml_collections.FrozenConfigDict  # the STEP_FIELDS of the config it was built from
   model: MixRI
   schedule: optax.Schedule
   optimizer: optax.GradientTransformation
   loss_fn: LossFn
+  _jitted: dict = dataclasses.field(default_factory=dict, init=False, repr=False)
 
   def init(self, rng, params=None) -> TrainState:
     """The state at step 0 (`init_train_state`): fresh params from `rng`, or `params`."""
@@ -92,9 +102,23 @@ class Recipe:
     """`train_step` of this recipe, unjitted."""
     return train_step(state, batch, loss_fn=self.loss_fn, optimizer=self.optimizer, schedule=self.schedule)
 
+  def _once(self, name: str, mesh: Mesh, make):
+    if (name, mesh) not in self._jitted:
+      self._jitted[name, mesh] = make()
+    return self._jitted[name, mesh]
+
+  def jit_init(self, mesh: Mesh):
+    """`init` jitted, its state replicated over `mesh`."""
+    return self._once('init', mesh, lambda: jax.jit(self.init, out_shardings=replicated(mesh)))
+
   def jit_step(self, mesh: Mesh):
     """`jit_train_step` of this recipe over `mesh`, with the config's XLA options."""
-    return jit_train_step(mesh, self.loss_fn, self.optimizer, self.schedule, self.config.deterministic_gpu)
+    return self._once('step', mesh, lambda: jit_train_step(mesh, self.loss_fn, self.optimizer, self.schedule,
+                                                           self.config.deterministic_gpu))
+
+  def jit_eval_step(self, mesh: Mesh):
+    """`jit_eval_step` of this recipe's loss over `mesh`."""
+    return self._once('eval', mesh, lambda: jit_eval_step(mesh, self.loss_fn))
 
   def flops(self, state, batch: dict) -> float:
     """FLOPs of one step on the global `batch`, counted on its jaxpr (mixri_jax/flops.py): the same figure on
@@ -106,7 +130,19 @@ class Recipe:
 
 def recipe(config: ml_collections.ConfigDict) -> Recipe:
   """The train step's parts for `config`: MixRI(config.model), the schedule of config.optim over
-  config.total_steps, its AdamW and the paper's loss."""
+  config.total_steps, its AdamW and the paper's loss; the same Recipe for every config of the same STEP_FIELDS."""
+  fields = {}
+  for name in STEP_FIELDS:
+    *parents, leaf = name.split('.')
+    node, value = fields, config
+    for parent in parents:
+      node, value = node.setdefault(parent, {}), value[parent]
+    node[leaf] = value[leaf].to_dict() if isinstance(value[leaf], ml_collections.ConfigDict) else value[leaf]
+  return _recipe(ml_collections.FrozenConfigDict(fields))
+
+
+@functools.lru_cache(maxsize=8)
+def _recipe(config: ml_collections.FrozenConfigDict) -> Recipe:
   model = MixRI(config.model)
   schedule = learning_rate_schedule(config.optim, config.total_steps)
   return Recipe(config, model, schedule, make_optimizer(config.optim, schedule), mixri_loss_fn(model, config))
