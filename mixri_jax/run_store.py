@@ -11,14 +11,14 @@ and written.
   WORKDIR/refiner.msgpack              the refiner trainer's params, at the end of its run
 
 WORKDIR may be a local folder (made absolute: orbax needs that) or any path etils.epath reads (gs://...): every
-file here goes through etils.epath, and config.json and metrics.jsonl are written under a temporary name and
-renamed, whole or not at all. Trained params leave a run through `evaluate/network.load_params` (any source)
+file here goes through etils.epath, and config.json and metrics.jsonl are written whole or not at all (a
+temporary file renamed, or on an object store one upload). Trained params leave a run through `evaluate/network.load_params` (any source)
 and `mixri_jax.pretrained` (a params file and its provenance).
 """
 from etils import epath
 
 from mixri_jax.config import upgrade_recorded
-from mixri_jax.files import FormatError, forget_listings, is_local, load_json, read_json_lines
+from mixri_jax.files import FormatError, atomic_write, forget_listings, is_local, load_json, read_json_lines
 
 CHECKPOINTS = 'checkpoints'
 UNREADABLE = CHECKPOINTS + '_unreadable'
@@ -84,9 +84,7 @@ class RunStore:
     return read_json_lines(str(self.metrics_path), torn_tail=True)
 
   def write_text(self, path: epath.Path, text: str) -> None:
-    """Writes one of the run's files whole or not at all: a temporary name beside it, then a rename."""
-    self.root.mkdir(parents=True, exist_ok=True)
-    temporary = path.parent / (path.name + '.tmp')
-    temporary.write_text(text)
-    temporary.replace(path)
+    """Writes one of the run's files whole or not at all (files.atomic_write: a temporary file renamed, or on an
+    object store one upload)."""
+    atomic_write(str(path), lambda f: f.write(text.encode()))
 

@@ -1,5 +1,6 @@
 """The trainer's parts that need no model: schedules, the optimiser, checkpoint fallback, metrics, process set-up."""
 import gc
+import json
 import logging
 import os
 import struct
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 from mixri_jax.config import load_config
-from mixri_jax.train import checkpoints, distributed
+import gcs_emulator
+from mixri_jax.train import checkpoints, distributed, metrics
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
 from mixri_jax.train.state import TrainState
@@ -104,6 +106,29 @@ def test_metrics_of_a_resumed_run_replace_those_after_its_checkpoint(tmp_path):
   writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=3)
   writer.write(4, {'loss': float('nan')})
   assert [(r['step'], r['loss']) for r in RunStore(str(tmp_path)).read_metrics()] == [(1, 1.0), (2, 0.5), (3, 1 / 3), (4, None)]
+
+
+def test_a_remote_metrics_log_is_uploaded_at_flushes_and_after_a_while_not_at_every_record(tmp_path, monkeypatch):
+  bucket = tmp_path / 'bucket'
+  bucket.mkdir()
+  steps = lambda: [json.loads(line)['step'] for line in (bucket / 'run' / 'metrics.jsonl').read_text().splitlines()]
+  with gcs_emulator.serve(bucket, 'mixri-test', monkeypatch) as requests:
+    writer = MetricsWriter(RunStore('gs://mixri-test/run'), resume_step=0)
+    for step in range(1, 4):
+      writer.write(step, {'loss': 1.0})
+    assert steps() == []  # written once, empty, as the run starts
+    writer.flush()  # before a checkpoint: every record so far
+    assert steps() == [1, 2, 3]
+    writer.flush()
+    monkeypatch.setattr(metrics, 'REMOTE_EVERY_S', 0.0)  # the last upload is old enough: the record goes now
+    writer.write(4, {'loss': 1.0})
+    assert steps() == [1, 2, 3, 4]
+    monkeypatch.setattr(metrics, 'REMOTE_EVERY_S', 1e9)
+    writer.write(5, {'loss': 1.0})
+    writer.close()
+    assert steps() == [1, 2, 3, 4, 5]
+  uploads = [method for method, path, _ in requests if method == 'POST' and 'metrics.jsonl' in path]
+  assert len(uploads) == 4, requests  # the first, two flushes with new records and one after a while; none else
 
 
 def test_process_settings_come_from_the_config_then_the_environment_then_jax_itself(monkeypatch):

@@ -247,6 +247,7 @@ def _train(config, store: RunStore, dataset_dir, mesh, manager, abstract, state,
                                       is_main))
           writer.write(step, record)
           if saving:
+            writer.flush()  # every record up to a checkpoint is kept with it
             checkpoints.save(manager, state, batches.state_at(step))
           progress.pause(time.perf_counter() - paused)  # validation and saving are not training time
         if stopping and step < total:

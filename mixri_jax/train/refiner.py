@@ -273,6 +273,7 @@ def train(config: ml_collections.ConfigDict, workdir: str, dataset_dir: str, pro
       bar.update(1)
       bar.set_postfix(loss=f'{loss:.4f}')
       if step % c.checkpoint_every == 0 or step == c.steps:
+        metrics.flush()  # every record up to a checkpoint is kept with it
         checkpoints.save(manager, state)
     checkpoints.wait(manager)
     metrics.close()
