@@ -100,7 +100,7 @@ def main(argv):
   config = _CONFIG.value
   mesh = synthetic.generated_meshes(config.seed, synthetic.object_ids('test', 1))[synthetic.TEST_START]
   model = MixRI(config.model)
-  params = init_params(model, config)
+  params = init_params(config)
   forward = jax.jit(lambda p, *inputs: model.apply({'params': p}, *inputs))
   encode = jax.jit(lambda p, images: model.apply({'params': p}, images, method=MixRI.encode))
   match = jax.jit(lambda p, *inputs: model.apply({'params': p}, *inputs, method=MixRI.match))

@@ -160,6 +160,20 @@ def check_trained_model(trained: dict, model: ml_collections.ConfigDict, source:
                     ', model.'.join(absent), ', '.join(repr(found[n][1]) for n in absent))
 
 
+def frozen_fields(config: ml_collections.ConfigDict, names) -> ml_collections.FrozenConfigDict:
+  """The fields `names` of `config` (dotted; a section's name takes it whole) alone, frozen: hashable, so that
+  what they make is cached by them, and a reader of any other field fails at once rather than reading a value
+  the cache did not key."""
+  fields = {}
+  for name in names:
+    *parents, leaf = name.split('.')
+    node, value = fields, config
+    for parent in parents:
+      node, value = node.setdefault(parent, {}), value[parent]
+    node[leaf] = value[leaf].to_dict() if isinstance(value[leaf], ml_collections.ConfigDict) else value[leaf]
+  return ml_collections.FrozenConfigDict(fields)
+
+
 def flat_fields(config) -> dict:
   """{dotted name: value} of every leaf of a ConfigDict (or dict)."""
   found = {}

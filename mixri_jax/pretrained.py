@@ -27,7 +27,6 @@ import ml_collections
 
 from mixri_jax import checkpoint_format
 from mixri_jax.evaluate.network import restore_params
-from mixri_jax.model import MixRI
 from mixri_jax.run_store import RunStore
 
 REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -75,7 +74,7 @@ def export(workdir: str, config: ml_collections.ConfigDict, out: str, config_fil
   if config.test.random_init:
     raise ValueError('test.random_init: export ships trained params; unset it')
   commit = _commit()  # before `out` is written: re-exporting over a tracked file would read as '+dirty'
-  params, step = restore_params(MixRI(config.model), config, workdir)
+  params, step = restore_params(config, workdir)
   data = checkpoint_format.params_bytes(params)
   overrides = {k: v if isinstance(v, (bool, int, float, str, type(None))) else repr(v)
                for k, v in (overrides or {}).items()}

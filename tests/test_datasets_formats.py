@@ -15,7 +15,7 @@ from mixri_jax import files
 from mixri_jax import mesh as mesh_lib
 from mixri_jax.datasets.formats import cnos, gso_1m, megapose_gso, records
 from mixri_jax.datasets.engine import objects
-from mixri_jax.geometry.rotations import invert_pose, make_pose, matrix_to_quaternion, random_rotation
+from mixri_jax.geometry.rotations import make_pose, matrix_to_quaternion, random_rotation
 
 HEIGHT, WIDTH = 30, 40
 

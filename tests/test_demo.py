@@ -19,7 +19,6 @@ from eval_bop_dataset import small_bop_dataset
 from mixri_jax import checkpoint_format, demo, pretrained
 from mixri_jax.config import load_config
 from mixri_jax.evaluate.network import init_params, load_params
-from mixri_jax.model import MixRI
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine.network import init_variables
 from mixri_jax.train import checkpoints
@@ -38,7 +37,7 @@ def workdir(tmp_path_factory):
   config = load_config(TINY)
   path = str(tmp_path_factory.mktemp('run'))
   manager = checkpoints.make_manager(RunStore(path), keep=1)
-  checkpoints.save(manager, TrainState(jnp.int32(7), init_params(MixRI(config.model), config), ()))
+  checkpoints.save(manager, TrainState(jnp.int32(7), init_params(config), ()))
   manager.wait_until_finished()
   manager.close()
   with open(os.path.join(path, 'metrics.jsonl'), 'w') as f:
@@ -71,7 +70,7 @@ def test_exported_params_load_back_with_their_provenance(workdir, exported):
   assert 'train.py --config configs/tiny.py' in info['train_command'] and info['params'] == 'tiny.msgpack'
   config = load_config(TINY)
   assert info['model'] == json.loads(config.model.to_json_best_effort())
-  expected = init_params(MixRI(config.model), config)
+  expected = init_params(config)
   assert info['num_params'] == sum(leaf.size for leaf in jax.tree.leaves(expected))
   loaded, step = load_params(out, config)
   assert step is None  # a params file has no step

@@ -15,7 +15,6 @@ from mixri_jax.config import load_config
 from mixri_jax.evaluate import batching
 from mixri_jax.evaluate.network import init_params
 from mixri_jax.evaluate.run import BopEvaluator
-from mixri_jax.model import MixRI
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
@@ -60,7 +59,7 @@ def _count_compiles():
 def test_batches_across_images_and_pnp_threads_give_the_poses_of_one_image_at_a_time(dataset, tmp_path, method):
   detections = os.path.join(dataset, 'detections_cnos.json')
   extra = {'test.oracle_noise_px': 2.0} if method == 'oracle' else {}
-  params = init_params(MixRI(_config().model), _config())
+  params = init_params(_config())
   other = jax.tree.map(lambda x: np.asarray(x) * 0.5, params)  # other weights of the same shapes
   shared, outputs, compiles = {}, {}, None
   for name, overrides in (('image', {'test.batch_across_images': False, 'test.pnp_threads': 1}),
@@ -96,7 +95,6 @@ from mixri_jax.config import load_config
 from mixri_jax.evaluate import batching
 from mixri_jax.evaluate.network import init_params
 from mixri_jax.evaluate.run import BopEvaluator
-from mixri_jax.model import MixRI
 assert jax.local_device_count() == 2
 apply = batching.PaddedJit(lambda p, x: x * p, jnp.float32(3.0), (1, 3), jax.local_devices())
 assert apply.batch_sizes == (2, 4), apply.batch_sizes
@@ -105,7 +103,7 @@ np.testing.assert_allclose(out(), 3.0 * np.arange(5))
 dataset, out_dir = sys.argv[1], sys.argv[2]
 for devices in (1, 0):
   config = load_config('configs/tiny.py', {'test.batch_sizes': (8,), 'test.devices': devices})
-  params = init_params(MixRI(config.model), config)
+  params = init_params(config)
   evaluator = BopEvaluator(config, dataset, os.path.join(dataset, 'detections_cnos.json'), progress=False)
   network = evaluator.network(params)
   assert len(network.predict._split.device_set) == (1 if devices == 1 else 2)

@@ -44,7 +44,7 @@ def dataset(tmp_path_factory):
 @pytest.fixture(scope='module')
 def params():
   config = load_config('configs/tiny.py')
-  return init_params(MixRI(config.model), config)
+  return init_params(config)
 
 
 @pytest.fixture(scope='module')
@@ -138,7 +138,7 @@ def test_no_checkpoint_is_a_clear_error(dataset, tmp_path):
 def test_checkpoint_of_another_model_is_a_clear_error(workdir):
   config = load_config('configs/tiny.py', {'model.dim': 16})
   with pytest.raises(ValueError, match='do not fit config.model'):
-    restore_params(MixRI(config.model), config, workdir)
+    restore_params(config, workdir)
 
 
 def test_missing_model_is_left_out_and_strict_stops_eval_py_with_one_line_naming_it(dataset, tmp_path):

@@ -79,9 +79,8 @@ def test_a_second_run_with_other_weights_compiles_nothing_and_uses_them(dataset,
   import jax
   from mixri_jax.evaluate.network import init_params
   from mixri_jax.evaluate.run import BopEvaluator
-  from mixri_jax.model import MixRI
   config = load_config('configs/tiny.py', {'test.batch_sizes': (1, 4), 'test.cache_reference_features': True})
-  first = init_params(MixRI(config.model), config)
+  first = init_params(config)
   second = jax.tree.map(lambda x: x * 1.5, first)
   compiles = []
   counting = [False]

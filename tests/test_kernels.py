@@ -151,7 +151,7 @@ def test_the_scanned_mixer_initialises_with_the_unrolled_parameter_tree_and_its_
   abstract = {it: jax.eval_shape(MixRI(config.model).init, jax.random.key(0), *inputs)['params']
               for it, config in configs.items()}
   assert shapes(abstract['scan']) == shapes(abstract['unroll'])
-  params = init_params(MixRI(configs['unroll'].model), configs['unroll'])
+  params = init_params(configs['unroll'])
   (loss_scan, _), grads_scan = _loss_and_grads(configs['scan'], params, batch)
   (loss_unroll, _), grads_unroll = _loss_and_grads(configs['unroll'], params, batch)
   np.testing.assert_allclose(loss_scan, loss_unroll, rtol=1e-5)
@@ -196,7 +196,7 @@ def test_whole_model_outputs_and_gradients_agree_between_the_kernel_paths():
   overrides = {'model.mixer_iters': 2, 'model.sap_iters': 2, 'model.saf_iters': 2, 'model.marq_iters': 2}
   configs = {path: load_config('configs/tiny.py', {**overrides, 'model.kernels': path}) for path in ('cpu', 'xla')}
   batch = _hard_batch(configs['cpu'])
-  params = init_params(MixRI(configs['cpu'].model), configs['cpu'])
+  params = init_params(configs['cpu'])
   (loss_cpu, out_cpu), grads_cpu = _loss_and_grads(configs['cpu'], params, batch)
   (loss_xla, out_xla), grads_xla = _loss_and_grads(configs['xla'], params, batch)
   assert np.isfinite(loss_cpu)

@@ -35,7 +35,7 @@ def tiny():
     loss, metrics = mixri_loss(outputs, batch, config.loss, config.image_size, config.model.softargmax_temperature)
     return outputs, loss, metrics
 
-  return config, model, init_params(model, config), batch, evaluate
+  return config, model, init_params(config), batch, evaluate
 
 
 def test_parameter_count_at_the_paper_config():

@@ -22,7 +22,6 @@ from mixri_jax.evaluate.estimator import Box, Observation, PoseEstimator, box_pr
 from mixri_jax.evaluate.network import init_params
 from mixri_jax.evaluate.run import BopEvaluator
 from mixri_jax.mesh import load_mesh
-from mixri_jax.model import MixRI
 
 pytestmark = pytest.mark.usefixtures('fast_compiles')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -49,7 +48,7 @@ def config(tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def params(config):
-  return init_params(MixRI(config.model), config)
+  return init_params(config)
 
 
 @pytest.fixture(scope='module')

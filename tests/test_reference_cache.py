@@ -21,7 +21,7 @@ pytestmark = pytest.mark.usefixtures('fast_compiles')
 def test_encode_references_then_match_equals_the_whole_forward():
   config = load_config('configs/tiny.py')
   model = MixRI(config.model)
-  params = init_params(model, config)
+  params = init_params(config)
   batch = random_batch(config, batch_size=2, seed=3)
   # Jitted, each a whole program (op by op, the first pass compiles every op of the network on its own).
   apply = jax.jit(model.apply, static_argnames='method')
@@ -58,7 +58,7 @@ def test_an_evaluation_with_the_cache_encodes_each_objects_references_once_to_th
   outputs, encoded = [], []
   for cache in (False, True):
     config = load_config('configs/tiny.py', {'test.batch_sizes': (4,), 'test.cache_reference_features': cache})
-    network = Network(config, init_params(MixRI(config.model), config))
+    network = Network(config, init_params(config))
     network.encode = _CountingEncode(network.encode)
     evaluator = BopEvaluator(config, dataset, detections, progress=False)
     outputs.append(str(tmp_path / str(cache) / 'mixri_synth-test.csv'))

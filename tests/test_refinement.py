@@ -15,7 +15,6 @@ from mixri_jax.evaluate.refining import Hypothesis, PoseRefiner, load_refiner
 from mixri_jax.evaluate.run import BopEvaluator
 from mixri_jax.geometry import camera, rotations
 from mixri_jax.mesh import Mesh
-from mixri_jax.model import MixRI
 from mixri_jax.refine import params as refiner_params
 from mixri_jax.refine import views
 from mixri_jax.refine.network import POSE_OUTPUTS, init_variables, input_channels
@@ -167,7 +166,7 @@ def _write_refiner(config, bias, path, **layout):
 def test_evaluation_refines_every_pose_and_records_it(tmp_path_factory, tmp_path):
   dataset = small_bop_dataset(tmp_path_factory)
   config = load_config('configs/tiny.py', {'test.batch_sizes': (4,), 'test.bank_cache': str(tmp_path / 'banks')})
-  params = init_params(MixRI(config.model), config)
+  params = init_params(config)
   shared = {}
   plain, plain_scores = BopEvaluator(config, dataset, 'gt', progress=False, shared=shared).run(
       params, str(tmp_path / 'plain_synth-test.csv'))

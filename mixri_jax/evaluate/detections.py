@@ -10,7 +10,6 @@ import dataclasses
 import os
 
 import numpy as np
-from absl import logging
 
 from mixri_jax.datasets.formats import bop, cnos
 from mixri_jax.evaluate.failures import Failures

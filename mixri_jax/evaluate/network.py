@@ -2,6 +2,7 @@
 newest readable checkpoint or one step of it, or a random initialisation where explicitly allowed), and its
 forward pass and encoder as padded jitted batches. Local paths and gs:// alike (etils.epath).
 """
+import functools
 import hashlib
 import os
 
@@ -12,19 +13,35 @@ from etils import epath
 
 from mixri_jax import checkpoint_format
 from mixri_jax.batch import initial_params
-from mixri_jax.config import check_trained_config
+from mixri_jax.config import check_trained_config, frozen_fields
 from mixri_jax.evaluate.batching import PaddedJit, eval_devices
 from mixri_jax.files import exists, load_json
 from mixri_jax.model import MixRI
 from mixri_jax.run_store import RunStore
 
 
-def init_params(model: MixRI, config: ml_collections.ConfigDict):
-  """Random parameters of `model` seeded by config.seed: those of step 0 of a run with that seed
+# What the network's parameters are made of: the model and the shapes of its inputs (batch.zero_model_inputs).
+PARAMS_FIELDS = ('image_size', 'model', 'data.num_refs', 'data.num_points')
+
+
+def init_params(config: ml_collections.ConfigDict):
+  """Random parameters of config's network seeded by config.seed: those of step 0 of a run with that seed
   (batch.initial_params; test.random_init, tests and benchmarks)."""
+  return _jitted_init(frozen_fields(config, PARAMS_FIELDS))(jax.random.PRNGKey(config.seed))
+
+
+def params_shapes(config: ml_collections.ConfigDict):
+  """The parameter tree of config's network as ShapeDtypeStructs, from the one traced `init_params`."""
+  return jax.eval_shape(_jitted_init(frozen_fields(config, PARAMS_FIELDS)), jax.random.PRNGKey(0))
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init(fields: ml_collections.FrozenConfigDict):
+  """The jitted initialisation of PARAMS_FIELDS' network, made (and traced) once per process."""
+  model = MixRI(fields.model)
   # The zero inputs are constants of the jitted function: XLA then drops the forward pass that init traces,
   # which halves the compile time.
-  return jax.jit(lambda rng: initial_params(model, config, rng))(jax.random.PRNGKey(config.seed))
+  return jax.jit(lambda rng: initial_params(model, fields, rng))
 
 
 def load_params(source: str, config: ml_collections.ConfigDict, step: int | None = None):
@@ -39,9 +56,9 @@ def load_params(source: str, config: ml_collections.ConfigDict, step: int | None
   if checkpoint is not None:
     if step is not None and step != checkpoint[1]:
       raise ValueError(f'{source}: a checkpoint of step {checkpoint[1]}, but step {step} was asked for')
-    return restore_params(MixRI(config.model), config, str(checkpoint[0]), checkpoint[1])
+    return restore_params(config, str(checkpoint[0]), checkpoint[1])
   if not (source.endswith('.msgpack') or (exists(source) and not epath.Path(source).is_dir())):
-    return restore_params(MixRI(config.model), config, source, step)
+    return restore_params(config, source, step)
   if step is not None:
     raise ValueError(f'{source}: a params file has no steps; a step is read from a training run\'s workdir')
   if not exists(source):
@@ -59,11 +76,11 @@ def read_params(path: str, config: ml_collections.ConfigDict):
     recorded = load_json(info)
     sha256 = recorded.get('sha256')
     check_trained_config(recorded, config, info)
-  expected = jax.eval_shape(lambda: init_params(MixRI(config.model), config))
+  expected = params_shapes(config)
   return checkpoint_format.read_params_file(path, expected, sha256)
 
 
-def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
+def restore_params(config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
   """The params of checkpoint `step` in WORKDIR/checkpoints, or of the newest readable one, and its step.
 
   Only the params are read (partial restore), so the evaluation config must match the training config's model
@@ -90,12 +107,12 @@ def restore_params(model: MixRI, config: ml_collections.ConfigDict, workdir: str
   if not steps:
     if config.test.random_init:
       logging.warning('%s: no checkpoint; evaluating a randomly initialised network (test.random_init)', directory)
-      return init_params(model, config), -1
+      return init_params(config), -1
     raise FileNotFoundError(f'{directory}: no checkpoint to evaluate (train first, or set '
                             '--config.test.random_init=True to evaluate an untrained network)')
   device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
   abstract = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device),
-                          jax.eval_shape(lambda: init_params(model, config)))
+                          params_shapes(config))
   restore = lambda candidate: checkpoint_format.restore_params(manager, candidate, abstract)
   if step is not None:
     params = _restore_named(restore, step, directory)

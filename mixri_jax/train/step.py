@@ -13,6 +13,7 @@ import optax
 from jax.sharding import Mesh
 
 from mixri_jax import flops
+from mixri_jax.config import frozen_fields
 from mixri_jax.losses import mixri_loss
 from mixri_jax.model import MixRI
 from mixri_jax.train.distributed import data_sharded, replicated
@@ -74,10 +75,10 @@ def compiler_options(platform: str, deterministic_gpu: bool = False) -> dict:
   return {}
 
 
-# The config fields a train step is made of. A recipe sees these alone, so the runs of one process that agree on
-# them (a resumed run, a run stopped at another step, a fine-tune of the same network) share one recipe, and JAX
-# traces and compiles its steps once: a field the step reads and this list lacks fails at once (the config the
-# recipe holds has no such field), it never goes stale.
+# The config fields a train step is made of. A recipe sees these alone (config.frozen_fields), so the runs of one
+# process that agree on them (a resumed run, a run stopped at another step, a fine-tune of the same network)
+# share one recipe, and JAX traces and compiles its steps once; a field the step reads and this list lacks fails
+# at once, it never goes stale.
 STEP_FIELDS = ('image_size', 'total_steps', 'deterministic_gpu', 'model', 'loss', 'optim', 'data.num_refs',
                'data.num_points')
 
@@ -131,14 +132,7 @@ class Recipe:
 def recipe(config: ml_collections.ConfigDict) -> Recipe:
   """The train step's parts for `config`: MixRI(config.model), the schedule of config.optim over
   config.total_steps, its AdamW and the paper's loss; the same Recipe for every config of the same STEP_FIELDS."""
-  fields = {}
-  for name in STEP_FIELDS:
-    *parents, leaf = name.split('.')
-    node, value = fields, config
-    for parent in parents:
-      node, value = node.setdefault(parent, {}), value[parent]
-    node[leaf] = value[leaf].to_dict() if isinstance(value[leaf], ml_collections.ConfigDict) else value[leaf]
-  return _recipe(ml_collections.FrozenConfigDict(fields))
+  return _recipe(frozen_fields(config, STEP_FIELDS))
 
 
 @functools.lru_cache(maxsize=8)

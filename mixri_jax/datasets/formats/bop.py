@@ -25,7 +25,6 @@ Writing a BOP test set (data/make_synthetic.py --kind bop writes through these):
     write_depth(depth_path(scene, im), depth_m, depth_scale), write_mask(mask_visib_path(scene, im, gt_id));
   write_targets(DIR/test_targets_bop19.json, targets_from_gt_info(...) of every scene).
 """
-import json
 import math
 import os
 import warnings

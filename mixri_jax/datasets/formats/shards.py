@@ -18,7 +18,6 @@ views through etils.epath there); the earlier format, a plain .npy of the same r
 (allow_pickle=False), is still read, and written with shard_format='.npy'.
 """
 import dataclasses
-import json
 import os
 
 import numpy as np
