@@ -20,10 +20,6 @@ from mixri_jax.evaluate.run import training_evaluation
 from mixri_jax.train import checkpoints, distributed
 from mixri_jax.train.loop import train_and_validate
 
-_CONFIG = config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string('workdir', None, 'Directory for checkpoints, metrics.jsonl and config.json.')
-flags.mark_flags_as_required(['config', 'workdir'])
 _ORBAX = f'{os.sep}orbax{os.sep}'
 
 
@@ -59,8 +55,13 @@ def main(argv):
     raise app.UsageError(f'unexpected arguments: {argv[1:]}')
   logging.get_absl_handler().addFilter(_quiet_orbax)
   sys.unraisablehook = checkpoints.quiet_closed_loops(sys.unraisablehook)
-  run(_CONFIG.value, _WORKDIR.value)
+  run(flags.FLAGS.config, flags.FLAGS.workdir)
 
 
 if __name__ == '__main__':
+  # Defined when train.py runs, not when it is imported for `run` (beside other modules that define --config).
+  config_flags.DEFINE_config_file('config', None, 'Experiment config file (configs/NAME.py[:arg]).',
+                                  lock_config=True)
+  flags.DEFINE_string('workdir', None, 'Directory for checkpoints, metrics.jsonl and config.json.')
+  flags.mark_flags_as_required(['config', 'workdir'])
   user_errors.run(main, 'train.py')

@@ -61,7 +61,7 @@ def train(workdir, cache, settings=None, devices=1):
 
 @functools.cache
 def _train_py():
-  """train.py as a module of this process (imported once: it defines its command-line flags)."""
+  """train.py as a module of this process (its flags are defined only when it runs as a script)."""
   spec = importlib.util.spec_from_file_location('train_py', os.path.join(ROOT, 'train.py'))
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
