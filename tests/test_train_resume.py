@@ -29,7 +29,7 @@ def test_a_killed_run_restarted_ends_as_if_never_stopped(train_reference, train_
       break
     time.sleep(0.01)
   assert run.wait() == -signal.SIGKILL, 'the run ended before it could be killed'
-  log = runs.train(workdir, train_cache, runs.WORKER)  # the data iterator's state restored in its worker
+  log = runs.train_here(workdir, runs.WORKER)  # the data iterator's state restored in its worker
   assert f'resuming from step {runs.EVERY}' in log
   assert runs.losses(workdir) == train_reference[1]  # bitwise, though the reference read its batches in-process
 

@@ -35,13 +35,9 @@ def test_tiny_trains_end_to_end(train_reference):
   assert [r['step'] for r in records if 'val_loss' in r] == [16, 32, 48]
 
 
-def test_four_devices_give_the_losses_of_one(train_reference, train_cache, tmp_path):
-  runs.train(str(tmp_path), train_cache, runs.SHORT, devices=4)
-  np.testing.assert_allclose(runs.losses(str(tmp_path)), train_reference[1][:5], rtol=1e-5)
-
-
-def test_two_processes_give_the_losses_of_one(train_reference, train_cache, tmp_path):
-  runs.train_two_processes(str(tmp_path), train_cache, runs.SHORT)
+def test_two_processes_of_two_devices_each_give_the_losses_of_one(train_reference, train_cache, tmp_path):
+  """Four devices of two hosts: the batch split over the devices of each process and over the processes."""
+  runs.train_two_processes(str(tmp_path), train_cache, runs.SHORT, devices=2)
   np.testing.assert_allclose(runs.losses(str(tmp_path)), train_reference[1][:5], rtol=1e-5)
 
 

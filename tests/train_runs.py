@@ -105,15 +105,15 @@ def losses(workdir):
   return [r['loss'] for r in records(workdir) if 'loss' in r]
 
 
-def train_two_processes(workdir, cache, settings=None):
-  """Runs train.py as two processes of one job, to the end."""
+def train_two_processes(workdir, cache, settings=None, devices=1):
+  """Runs train.py as two processes of one job, of `devices` CPU devices each, to the end."""
   with socket.socket() as s:  # a free port for the coordinator
     s.bind(('localhost', 0))
     port = s.getsockname()[1]
   workers = [subprocess.Popen(command(workdir, {**(settings or {}), 'distributed.num_processes': 2,
                                                'distributed.coordinator_address': f'localhost:{port}',
                                                'distributed.process_id': i}),
-                              env=env(cache), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              env=env(cache, devices), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]
   errors = [worker.communicate(timeout=600)[1] for worker in workers]
   assert [worker.returncode for worker in workers] == [0, 0], errors[0][-3000:] + errors[1][-3000:]
