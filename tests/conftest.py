@@ -48,6 +48,14 @@ def compilation_cache(train_cache):  # pylint: disable=redefined-outer-name
 
 
 @pytest.fixture(scope='session')
+def command_env(train_cache):  # pylint: disable=redefined-outer-name
+  """The environment of a command of the repository run in a subprocess: the CPU, the session's compilation
+  cache and XLA's quick compilations, as the train.py runs have (tests/train_runs.py)."""
+  import train_runs
+  return train_runs.env(train_cache)
+
+
+@pytest.fixture(scope='session')
 def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined-outer-name
   """One uninterrupted single-process, single-device train.py run of the tiny config for train_runs.STEPS
   steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, in the first

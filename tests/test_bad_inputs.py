@@ -54,6 +54,7 @@ import trimesh
 from corrupt import flip_a_byte_of_the_largest_file, store_masks_as_bop_toolkit
 from eval_bop_dataset import small_bop_dataset
 import gcs_emulator
+import train_runs
 from mixri_jax import config as config_lib
 from mixri_jax import files, pretrained, user_errors
 from mixri_jax.bop import csv_io, score
@@ -343,15 +344,23 @@ def test_prepare_refuses_to_relabel_a_finished_split_made_with_another_config(br
   assert data.num_samples > 0
 
 
-@pytest.mark.slow  # trains, then resumes
+def _refused_by_train_py(workdir, settings) -> str:
+  """The one line train.py prints for the user error its `run` raises on the tiny config with `settings`."""
+  with pytest.raises(Exception) as error:
+    train_runs.train_here(str(workdir), settings)
+  line = user_errors.message(error.value)
+  assert line is not None, error.value  # a user error, not a bug
+  return line
+
+
 def test_resume_with_another_model_refuses_before_writing_anything(tmp_path):
   workdir = tmp_path / 'run'
   os.makedirs(workdir / 'checkpoints' / '3')
   (workdir / 'config.json').write_text(load_config(TINY).to_json_best_effort(indent=2))
   (workdir / 'metrics.jsonl').write_text('{"step": 1, "loss": 1.0}\n')
   before = _files(workdir)
-  status, lines = _command('train.py', '--config', TINY, '--workdir', str(workdir), '--config.model.dim=16')
-  _assert_one_line_error(status, lines, 'config.json', 'model.dim=32 there, 16 now')
+  line = _refused_by_train_py(workdir, {'model.dim': 16})
+  assert 'config.json' in line and 'model.dim=32 there, 16 now' in line, line
   assert _files(workdir) == before and not (workdir / 'lock').exists()
 
 
@@ -887,14 +896,12 @@ def test_a_truncated_bank_in_a_bucket_is_rendered_again_and_uploaded_whole(tmp_p
 
 # ------------------------------------------------------------------------------- config values and command-line sizes
 
-@pytest.mark.slow  # train.py in subprocesses
 @pytest.mark.parametrize('override, message', [
-    ('--config.keep_checkpoints=0', 'config.keep_checkpoints: 0 is not an integer >= 1'),
-    ('--config.optim.learning_rate=-0.001', r'config.optim.learning_rate: -0.001 is not a number in (0, inf)'),
+    ({'keep_checkpoints': 0}, 'config.keep_checkpoints: 0 is not an integer >= 1'),
+    ({'optim.learning_rate': -0.001}, r'config.optim.learning_rate: -0.001 is not a number in (0, inf)'),
 ])
 def test_a_bad_config_value_is_refused_before_anything_is_built(tmp_path, override, message):
-  status, lines = _command('train.py', '--config', TINY, '--workdir', str(tmp_path / 'run'), override)
-  _assert_one_line_error(status, lines, message)
+  assert message in _refused_by_train_py(tmp_path / 'run', override)
   assert not (tmp_path / 'run').exists()
 
 

@@ -199,41 +199,41 @@ def test_demo_trains_without_shipped_params_then_evaluates_them_and_another_mode
 
 
 @pytest.mark.slow  # command lines in subprocesses
-def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path):
+def test_export_command_line_writes_the_params_and_its_json(workdir, tmp_path, command_env):
   out = str(tmp_path / 'tiny.msgpack')
   result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
                            '--workdir', workdir, '--out', out, '--config.total_steps=7'],
-                          cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+                          cwd=ROOT, capture_output=True, text=True, env=command_env)
   assert result.returncode == 0, result.stderr[-2000:]
   info = json.loads(open(checkpoint_format.info_path(out)).read())
   assert info['step'] == 7 and info['overrides'] == {'total_steps': 7} and info['config'] == 'configs/tiny.py'
   load_params(out, load_config(TINY))
   result = subprocess.run([sys.executable, '-m', 'mixri_jax.pretrained', '--config', 'configs/tiny.py',
                            '--workdir', str(tmp_path / 'none'), '--out', out],
-                          cwd=ROOT, capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+                          cwd=ROOT, capture_output=True, text=True, env=command_env)
   assert result.returncode == 1 and result.stderr.strip().splitlines()[-1].startswith('mixri_jax.pretrained: ')
 
 
-def _eval_py(*args):
+def _eval_py(env, *args):
   return subprocess.run([sys.executable, 'eval.py', '--config', 'configs/tiny.py', *args], cwd=ROOT,
-                        capture_output=True, text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'}, timeout=600)
+                        capture_output=True, text=True, env=env, timeout=600)
 
 
 @pytest.mark.slow  # eval.py in subprocesses, one of them compiling the network
 def test_eval_py_evaluates_a_params_file_on_a_bop_folder_checked_as_the_demo_checks_it(exported, workdir, tmp_path,
-                                                                                        tmp_path_factory):
+                                                                                        tmp_path_factory, command_env):
   out, _ = exported
   dataset = small_bop_dataset(tmp_path_factory)
   common = ['--dataset_dir', dataset, '--detections', os.path.join(dataset, 'detections_cnos.json')]
   output = str(tmp_path / 'mixri_synth-test.csv')
   for refused in (['--params', out, '--workdir', workdir], ['--params', out, '--step', '7'], []):
-    result = _eval_py(*refused, *common, '--output', output)
+    result = _eval_py(command_env, *refused, *common, '--output', output)
     assert result.returncode != 0 and not os.path.exists(output), result.stderr[-2000:]
-  result = _eval_py('--params', out, '--config.model.dim=16', *common, '--output', output)
+  result = _eval_py(command_env, '--params', out, '--config.model.dim=16', *common, '--output', output)
   last = result.stderr.strip().splitlines()[-1]
   assert result.returncode == 1 and last.startswith(f'eval.py: {checkpoint_format.info_path(out)}: ') and 'model.dim' in last
   # At another crop size than it was trained at: evaluated, with the warning.
-  result = _eval_py('--params', out, '--config.image_size=96', '--config.test.batch_sizes=(4,)', *common,
+  result = _eval_py(command_env, '--params', out, '--config.image_size=96', '--config.test.batch_sizes=(4,)', *common,
                     '--output', output)
   assert result.returncode == 0, result.stderr[-3000:]
   assert 'the params were trained at image_size 64, config.image_size is 96 here' in result.stderr

@@ -219,7 +219,7 @@ def test_api_boxes_and_mesh_units(config, params, dataset):
 
 
 @pytest.mark.slow  # the command in a subprocess, compiling the network
-def test_command_on_a_folder_of_examples_goes_past_a_broken_one(dataset, params, tmp_path):
+def test_command_on_a_folder_of_examples_goes_past_a_broken_one(dataset, params, tmp_path, command_env):
   params_file = tmp_path / 'tiny.msgpack'
   params_file.write_bytes(checkpoint_format.params_bytes(params))
   good = predict.write_bop_example(dataset, 'gt', 0, 0, str(tmp_path / 'examples' / 'a'))
@@ -229,7 +229,7 @@ def test_command_on_a_folder_of_examples_goes_past_a_broken_one(dataset, params,
   result = subprocess.run([sys.executable, '-m', 'mixri_jax.predict', str(tmp_path / 'examples'), '--config',
                            'configs/tiny.py', '--params', str(params_file), '--nopictures',
                            f'--config.test.bank_cache={tmp_path / "banks"}'], cwd=ROOT, capture_output=True,
-                          text=True, env={**os.environ, 'JAX_PLATFORMS': 'cpu'}, timeout=600)
+                          text=True, env=command_env, timeout=600)
   assert result.returncode == 1, result.stderr[-2000:]
   errors = [line for line in result.stderr.splitlines() if line.startswith('mixri_jax.predict:')]
   assert errors == [f'mixri_jax.predict: {broken}/image_rgb.png: no such image']

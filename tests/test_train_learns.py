@@ -23,11 +23,11 @@ def test_the_train_step_fits_one_batch():
   than the tiny config's 32: at 32 a few points keep a wrong heatmap mode for more than 100 steps."""
   config = load_config(os.path.join(ROOT, 'configs', 'tiny.py'), {'model.dim': 64, 'model.num_heads': 4,
                                                                   'optim.schedule': 'constant'})
-  parts = recipe(config)
-  step = parts.jit_step(distributed.data_mesh())
+  parts, mesh = recipe(config), distributed.data_mesh()
+  step = parts.jit_step(mesh)
   batch = {key: value for key, value in random_batch(config, config.batch_size, occluded_fraction=0.1).items()
            if key in DEVICE_KEYS}
-  state = jax.jit(parts.init)(jax.random.PRNGKey(config.seed))
+  state = parts.jit_init(mesh)(jax.random.PRNGKey(config.seed))
   history = []
   for _ in range(60):
     state, metrics = step(state, batch)

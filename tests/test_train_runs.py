@@ -1,6 +1,6 @@
-"""The tiny config trained end to end by train.py: the run's records and checkpoints, data parallelism over
-devices and processes (subprocesses) giving the losses of one, and a fine-tune from exported params (the helpers
-and the reference run: tests/train_runs.py)."""
+"""The tiny config trained end to end by train.py: the run's records and checkpoints, and a fine-tune from
+exported params, whose run on two processes of two devices each (subprocesses) gives the losses of one device
+(the helpers and the reference run: tests/train_runs.py)."""
 import json
 import os
 
@@ -35,13 +35,8 @@ def test_tiny_trains_end_to_end(train_reference):
   assert [r['step'] for r in records if 'val_loss' in r] == [16, 32, 48]
 
 
-def test_two_processes_of_two_devices_each_give_the_losses_of_one(train_reference, train_cache, tmp_path):
-  """Four devices of two hosts: the batch split over the devices of each process and over the processes."""
-  runs.train_two_processes(str(tmp_path), train_cache, runs.SHORT, devices=2)
-  np.testing.assert_allclose(runs.losses(str(tmp_path)), train_reference[1][:5], rtol=1e-5)
-
-
-def test_a_run_fine_tuned_from_exported_params_starts_from_them(train_reference, train_cache, tmp_path):
+def test_a_fine_tune_starts_from_exported_params_and_two_processes_of_two_devices_give_its_losses(
+    train_reference, train_cache, tmp_path):
   params = str(tmp_path / 'tiny.msgpack')  # exported here; its command line: tests/test_demo.py
   pretrained.export(train_reference[0], load_config(runs.TINY), params, runs.TINY)
   workdir = str(tmp_path / 'run')
@@ -49,8 +44,10 @@ def test_a_run_fine_tuned_from_exported_params_starts_from_them(train_reference,
   # The same batches as the reference's first 5 steps, seen by the reference's trained parameters: lower losses.
   losses = runs.losses(workdir)
   assert len(losses) == 5 and np.mean(losses) < 0.98 * np.mean(train_reference[1][:5]), (losses, train_reference[1][:5])
-  # Two processes load the file too (after joining the job: loading touches the JAX backend) and agree.
-  runs.train_two_processes(str(tmp_path / 'two'), train_cache, {**runs.SHORT, 'init_params': params})
+  # Data parallelism over four devices of two hosts (the batch split over the devices of each process and over
+  # the processes) gives the losses of one device; both processes load the file, after joining the job (loading
+  # touches the JAX backend).
+  runs.train_two_processes(str(tmp_path / 'two'), train_cache, {**runs.SHORT, 'init_params': params}, devices=2)
   np.testing.assert_allclose(runs.losses(str(tmp_path / 'two')), losses, rtol=1e-5)
   # Parameters of another network are refused in one line naming the file, before the run writes anything.
   other = os.path.join(runs.ROOT, 'pretrained', 'cpu.msgpack')

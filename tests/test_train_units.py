@@ -15,6 +15,7 @@ import gcs_emulator
 from mixri_jax.train import checkpoints, distributed, metrics
 from mixri_jax.train.metrics import MetricsWriter
 from mixri_jax.train.optimizer import learning_rate_schedule, make_optimizer
+from mixri_jax.train.step import recipe
 from mixri_jax.train.state import TrainState
 from mixri_jax.run_store import RunStore
 
@@ -106,6 +107,19 @@ def test_metrics_of_a_resumed_run_replace_those_after_its_checkpoint(tmp_path):
   writer = MetricsWriter(RunStore(str(tmp_path)), resume_step=3)
   writer.write(4, {'loss': float('nan')})
   assert [(r['step'], r['loss']) for r in RunStore(str(tmp_path)).read_metrics()] == [(1, 1.0), (2, 0.5), (3, 1 / 3), (4, None)]
+
+
+def test_runs_of_the_same_step_fields_share_one_recipe_and_its_jitted_steps_and_read_no_other_field():
+  tiny = lambda **overrides: load_config(os.path.join(CONFIGS, 'tiny.py'), overrides)
+  parts, mesh = recipe(tiny()), distributed.data_mesh()
+  # A resumed run, one stopped at another step, another seed or data worker count: the same train step.
+  assert recipe(tiny(stop_at_step=3, seed=2, log_every=7, **{'data.num_workers': 0})) is parts
+  assert parts.jit_step(mesh) is parts.jit_step(mesh) and parts.jit_init(mesh) is parts.jit_init(mesh)
+  assert parts.jit_eval_step(mesh) is parts.jit_eval_step(mesh)
+  for changed in ({'optim.learning_rate': 5e-4}, {'total_steps': 7}, {'model.dim': 16}, {'data.num_points': 8}):
+    assert recipe(tiny(**changed)) is not parts, changed
+  with pytest.raises(AttributeError):  # a field outside STEP_FIELDS: a recipe that read it would fail at once
+    parts.config.seed  # pylint: disable=pointless-statement
 
 
 def test_a_remote_metrics_log_is_uploaded_at_flushes_and_after_a_while_not_at_every_record(tmp_path, monkeypatch):
