@@ -57,9 +57,9 @@ def command_env(train_cache):  # pylint: disable=redefined-outer-name
 
 @pytest.fixture(scope='session')
 def train_reference(tmp_path_factory, train_cache):  # pylint: disable=redefined-outer-name
-  """One uninterrupted single-process, single-device train.py run of the tiny config for train_runs.STEPS
-  steps, which the train.py tests compare with: (workdir, per-step losses). Made once per session, in the first
-  test process that asks (the others wait for it on a lock and read the same run)."""
+  """One uninterrupted single-process, single-device train.py run (its `run`) of the tiny config for
+  train_runs.STEPS steps, which the train.py tests compare with: (workdir, per-step losses). Made once per
+  session, in the first test process that asks (the others wait for it on a lock and read the same run)."""
   import fcntl
   import train_runs
   root = _session_dir(tmp_path_factory)

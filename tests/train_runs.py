@@ -1,8 +1,8 @@
 """What the tests of train.py share (test_train_runs.py, test_train_resume.py, test_train_gcs.py): the tiny
-config's settings, train.py as a subprocess (`train`: its command line, in the environment of one persistent
-compilation cache) or in this process (`train_here`: train.py's `run`, for the runs that need no process of their
-own); the fixtures of that cache and of the reference run they compare with are conftest.py's `train_cache` and
-`train_reference`.
+config's settings, train.py in this process (`train_here`: its `run`) and, for the runs that need processes of
+their own (a run killed, a job of two processes), its command line (`command`, `train_two_processes`) in the
+environment of one persistent compilation cache (`env`); the fixtures of that cache and of the reference run
+they compare with are conftest.py's `train_cache` and `train_reference`.
 
 The runs read their batches in-process (data.num_workers = 0: no worker process to start); the killed run reads
 them from a worker process, as by default, and still ends with the reference's losses (the loader makes the
@@ -37,7 +37,8 @@ SHORT = {'total_steps': 5}  # the constant schedule makes these 5 steps a prefix
 
 
 def env(cache, devices=1):
-  """This process's environment for a train.py of `devices` CPU devices compiling into `cache`."""
+  """This process's environment for a command of the repository (train.py, eval.py, ...) on `devices` CPU
+  devices, compiling into `cache` with XLA's quick compilations."""
   variables = {k: v for k, v in os.environ.items() if not k.startswith(('JAX_', 'XLA_', 'SLURM_', 'OMPI_'))}
   variables.update(JAX_PLATFORMS='cpu', JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS='0',
              JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES='0', JAX_DISABLE_MOST_OPTIMIZATIONS='1',
@@ -49,14 +50,6 @@ def command(workdir, settings=None):
   """train.py's command line for the tiny config with SETTINGS and `settings`."""
   flags = [f'--config.{name}={value}' for name, value in {**SETTINGS, **(settings or {})}.items()]
   return [sys.executable, os.path.join(ROOT, 'train.py'), f'--workdir={workdir}', '--config', TINY, *flags]
-
-
-def train(workdir, cache, settings=None, devices=1):
-  """Runs train.py as a subprocess to the end; returns its stderr (absl logs there)."""
-  done = subprocess.run(command(workdir, settings), env=env(cache, devices), cwd=ROOT, capture_output=True,
-                        text=True, timeout=600)
-  assert done.returncode == 0, done.stderr[-4000:]
-  return done.stderr
 
 
 @functools.cache
