@@ -14,9 +14,21 @@ def flip_a_byte_of_the_largest_file(step_dir):
   over several files, and a flipped byte there fails the JSON decoder instead."""
   paths = [os.path.join(root, name) for root, _, names in os.walk(step_dir) for name in names]
   data = [path for path in paths if os.path.basename(os.path.dirname(path)) == 'd']
-  largest = max(data or paths, key=os.path.getsize)
-  with open(largest, 'r+b') as f:
-    f.seek(os.path.getsize(largest) // 2)
+  _flip_the_middle_byte(max(data or paths, key=os.path.getsize))
+
+
+def flip_a_byte_of_every_file(step_dir):
+  """Inverts the middle byte of every file under `step_dir`: a checkpoint no reader can take, whichever of its
+  files a partial restore reads (orbax may spread the arrays over several data files, some holding none of them)."""
+  for root, _, names in os.walk(step_dir):
+    for name in names:
+      if os.path.getsize(os.path.join(root, name)):
+        _flip_the_middle_byte(os.path.join(root, name))
+
+
+def _flip_the_middle_byte(path):
+  with open(path, 'r+b') as f:
+    f.seek(os.path.getsize(path) // 2)
     byte = f.read(1)
     f.seek(-1, os.SEEK_CUR)
     f.write(bytes([byte[0] ^ 0xFF]))

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from corrupt import flip_a_byte_of_the_largest_file
+from corrupt import flip_a_byte_of_every_file, flip_a_byte_of_the_largest_file
 from eval_bop_dataset import small_bop_dataset
 from mixri_jax import checkpoint_format, user_errors
 from mixri_jax.config import load_config
@@ -94,7 +94,7 @@ def test_a_damaged_newest_checkpoint_falls_back_with_a_warning_and_stays_in_plac
   # Asked for by step, the damaged one is an error naming it.
   with pytest.raises(ValueError, match=f'{newest}: .* differ from the checksums'):
     restore_params(config, workdir, step=7)
-  flip_a_byte_of_the_largest_file(tmp_path / 'checkpoints' / '3')
+  flip_a_byte_of_every_file(tmp_path / 'checkpoints' / '3')
   with pytest.raises(ValueError, match=r'no checkpoint can be read \(steps \[3, 7\]'):
     restore_params(config, workdir)
   gc.collect()
