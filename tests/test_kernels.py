@@ -13,6 +13,7 @@ from random_batch import random_batch
 
 INPUTS = ('query', 'refs', 'ref_uv', 'ref_occ')
 ITERATIONS = ('scan', 'unroll')
+TWO_OF_EACH = {'model.mixer_iters': 2, 'model.sap_iters': 2, 'model.saf_iters': 2, 'model.marq_iters': 2}
 
 pytestmark = pytest.mark.usefixtures('fast_compiles')  # compile-bound (tests/conftest.py)
 
@@ -141,9 +142,9 @@ def test_cudnn_falls_back_to_xla_on_the_odd_lengths_it_refuses_with_a_mask(monke
 @pytest.mark.slow  # compiles the model and its gradients twice
 def test_the_scanned_mixer_initialises_with_the_unrolled_parameter_tree_and_its_train_step_runs():
   # Parameters created inside the mixer's nested scans leak tracers on flax 0.12.9 and newer: init unrolls.
-  # Two outer iterations, each scanning every module once: the nesting that leaked.
-  overrides = {'model.kernels': 'xla', 'model.mixer_iters': 2, 'model.sap_iters': 1, 'model.saf_iters': 1,
-               'model.marq_iters': 1}
+  # Two outer iterations, each scanning every module: the nesting that leaked. The unrolled side is the XLA path
+  # of the kernel-path test below, whose compiled program it then loads from the compilation cache.
+  overrides = {'model.kernels': 'xla', **TWO_OF_EACH}
   configs = {it: load_config('configs/tiny.py', {**overrides, 'model.iterations': it}) for it in ITERATIONS}
   batch = _hard_batch(configs['scan'])
   inputs = [batch[k] for k in INPUTS]
@@ -193,8 +194,7 @@ def _loss_and_grads(config, params, batch):
 @pytest.mark.slow  # compiles the model and its gradients twice
 def test_whole_model_outputs_and_gradients_agree_between_the_kernel_paths():
   # Two iterations of every module, so that the shared weights and the scans are exercised too.
-  overrides = {'model.mixer_iters': 2, 'model.sap_iters': 2, 'model.saf_iters': 2, 'model.marq_iters': 2}
-  configs = {path: load_config('configs/tiny.py', {**overrides, 'model.kernels': path}) for path in ('cpu', 'xla')}
+  configs = {path: load_config('configs/tiny.py', {**TWO_OF_EACH, 'model.kernels': path}) for path in ('cpu', 'xla')}
   batch = _hard_batch(configs['cpu'])
   params = init_params(configs['cpu'])
   (loss_cpu, out_cpu), grads_cpu = _loss_and_grads(configs['cpu'], params, batch)
