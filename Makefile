@@ -1,5 +1,5 @@
 # Two commands set everything up on a fresh machine: `make demo` and `make test`. `make test-fast` leaves out the
-# tests marked slow (@pytest.mark.slow), for the edit-test loop: 126 s on two cores (make test: 449 s) at the latest
+# tests marked slow (@pytest.mark.slow), for the edit-test loop: 126 s on two cores (make test: 421 s) at the latest
 # measurement (docs/BENCHMARKS.md, "The test suite"). -rs prints why a test skipped.
 # Both run the test files on TEST_WORKERS processes (pytest-xdist; a file's tests stay together, sharing their
 # module fixtures); TEST_WORKERS=0 runs them in this process. Three processes on two cores beat two (951 s against
