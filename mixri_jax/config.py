@@ -76,14 +76,19 @@ def upgrade_flat(recorded: dict) -> dict:
 
 def upgrade_recorded(recorded: dict) -> dict:
   """A config as a run recorded it (its config.json, nested dicts) with every renamed field under its name now."""
-  upgraded = {}
-  for name, value in flat_fields(recorded).items():
-    *parents, leaf = current_name(name).split('.')
-    node = upgraded
+  return _nested({current_name(name): value for name, value in flat_fields(recorded).items()})
+
+
+def _nested(fields: dict) -> dict:
+  """{dotted name: value} as nested dicts."""
+  nested = {}
+  for name, value in fields.items():
+    *parents, leaf = name.split('.')
+    node = nested
     for parent in parents:
       node = node.setdefault(parent, {})
     node[leaf] = value
-  return upgraded
+  return nested
 
 
 def load_config(path: str, overrides: dict | None = None) -> ml_collections.ConfigDict:
@@ -164,14 +169,14 @@ def frozen_fields(config: ml_collections.ConfigDict, names) -> ml_collections.Fr
   """The fields `names` of `config` (dotted; a section's name takes it whole) alone, frozen: hashable, so that
   what they make is cached by them, and a reader of any other field fails at once rather than reading a value
   the cache did not key."""
-  fields = {}
-  for name in names:
-    *parents, leaf = name.split('.')
-    node, value = fields, config
-    for parent in parents:
-      node, value = node.setdefault(parent, {}), value[parent]
-    node[leaf] = value[leaf].to_dict() if isinstance(value[leaf], ml_collections.ConfigDict) else value[leaf]
-  return ml_collections.FrozenConfigDict(fields)
+  return ml_collections.FrozenConfigDict(_nested({name: _value(config, name) for name in names}))
+
+
+def _value(config, name: str):
+  """The value (a section: the ConfigDict) of the dotted field `name` of `config`."""
+  for key in name.split('.'):
+    config = config[key]
+  return config
 
 
 def flat_fields(config) -> dict:

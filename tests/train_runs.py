@@ -62,6 +62,18 @@ def _train_py():
 
 
 @contextlib.contextmanager
+def quick_compilations():
+  """XLA's expensive optimisation passes skipped meanwhile in this process, as `env` skips them in a subprocess
+  (jax_disable_most_optimizations: the same numbers, sooner)."""
+  previous = jax.config.read('jax_disable_most_optimizations')
+  jax.config.update('jax_disable_most_optimizations', True)
+  try:
+    yield
+  finally:
+    jax.config.update('jax_disable_most_optimizations', previous)
+
+
+@contextlib.contextmanager
 def _logs():
   """What this process logs at INFO and above meanwhile, as the text train.py would print."""
   stream, root = io.StringIO(), logging.getLogger()
@@ -79,13 +91,8 @@ def train_here(workdir, settings=None):
   """Runs train.py's `run` in this process on the tiny config with SETTINGS and `settings` ({dotted: value}) as
   its subprocess runs them (jax_disable_most_optimizations, as in their environment); returns its log."""
   config = load_config(TINY, {**SETTINGS, **(settings or {})})
-  optimisations = jax.config.read('jax_disable_most_optimizations')
-  jax.config.update('jax_disable_most_optimizations', True)
-  try:
-    with _logs() as log:
-      _train_py().run(config, workdir)
-  finally:
-    jax.config.update('jax_disable_most_optimizations', optimisations)
+  with quick_compilations(), _logs() as log:
+    _train_py().run(config, workdir)
   return log.getvalue()
 
 
